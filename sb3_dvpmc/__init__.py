@@ -1,0 +1,10 @@
+"""sb3-dvpmc: model-based RL with model predictive control for Stable-Baselines3."""
+
+import os
+
+from sb3_dvpmc.dvpmc import DVPMC
+
+with open(os.path.join(os.path.dirname(__file__), "version.txt")) as file_handler:
+    __version__ = file_handler.read().strip()
+
+__all__ = ["DVPMC", "__version__"]

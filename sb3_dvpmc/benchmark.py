@@ -1,0 +1,298 @@
+"""Benchmark DVPMC against SB3's SAC and TD3 on one env: same seeds, budget and evaluation protocol.
+
+Example::
+
+    python -m sb3_dvpmc.benchmark --env InvertedPendulum-v5 --algos dvpmc sac td3 --seeds 5 \
+        --budget 10000 --threshold 1000 --out benchmarks/InvertedPendulum-v5
+
+Every run (algo, seed) is a separate process with one torch thread. Every ``--eval-freq`` env steps
+the agent is evaluated on ``--eval-episodes`` deterministic episodes, run side by side in a VecEnv
+(one episode per env). Each evaluation is appended to ``<out>/runs/<algo>_seed<k>.csv`` as soon as it
+is done, so an interrupted benchmark resumes with the runs it has not finished. Training wall-clock
+excludes evaluation time. The summary (``summary.csv``, ``summary.md``) and the learning-curve plot
+(``learning_curve.png``) are rebuilt from all run files.
+"""
+
+import argparse
+import csv
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+RUN_FIELDS = ["algo", "seed", "timesteps", "mean_return", "std_return", "train_wall_s", "eval_wall_s"]
+SUMMARY_FIELDS = [
+    "algo",
+    "seed",
+    "steps_to_threshold",
+    "train_wall_to_threshold_s",
+    "final_return",
+    "train_wall_s",
+    "act_ms_batch1",
+    "act_ms_batch8",
+]
+
+
+@dataclass
+class RunConfig:
+    """One benchmark run: algorithm, seed and the shared protocol."""
+
+    algo: str
+    seed: int
+    env_id: str
+    budget: int
+    eval_freq: int
+    eval_episodes: int
+    out_dir: str
+    algo_kwargs: dict[str, Any]
+
+
+def make_algo(algo: str, env_id: str, seed: int, algo_kwargs: dict[str, Any]) -> Any:
+    """Build an algorithm with its defaults (SB3 defaults for SAC and TD3) plus ``algo_kwargs``."""
+    from stable_baselines3 import SAC, TD3
+
+    from sb3_dvpmc import DVPMC
+
+    classes = {"dvpmc": DVPMC, "sac": SAC, "td3": TD3}
+    if algo not in classes:
+        raise ValueError(f"Unknown algo={algo!r}; supported: {sorted(classes)}")
+    return classes[algo]("MlpPolicy", env_id, seed=seed, verbose=0, **algo_kwargs)
+
+
+def action_latency_ms(model: Any, env_id: str, n_envs: int, n_calls: int = 50) -> float:
+    """Mean milliseconds per ``predict(deterministic=True)`` call on a batch of ``n_envs`` real observations."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    env = make_vec_env(env_id, n_envs=n_envs, seed=12345)
+    obs = env.reset()
+    model.predict(obs, deterministic=True)
+    start = time.perf_counter()
+    for _ in range(n_calls):
+        model.predict(obs, deterministic=True)
+    env.close()
+    return 1000.0 * (time.perf_counter() - start) / n_calls
+
+
+def run_one(cfg: RunConfig) -> str:
+    """Train one (algo, seed), evaluating periodically; returns the path of its run CSV."""
+    import torch as th
+
+    th.set_num_threads(1)
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    runs_dir = os.path.join(cfg.out_dir, "runs")
+    os.makedirs(runs_dir, exist_ok=True)
+    path = os.path.join(runs_dir, f"{cfg.algo}_seed{cfg.seed}.csv")
+    tmp_path = path + ".partial"
+    model = make_algo(cfg.algo, cfg.env_id, cfg.seed, cfg.algo_kwargs)
+    eval_env = make_vec_env(cfg.env_id, n_envs=cfg.eval_episodes, seed=10_000 + cfg.seed)
+
+    class PeriodicEval(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.next_eval = cfg.eval_freq
+            self.eval_time = 0.0
+            self.start = time.perf_counter()
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps >= self.next_eval:
+                self.next_eval += cfg.eval_freq
+                t0 = time.perf_counter()
+                returns, _ = evaluate_policy(
+                    self.model, eval_env, n_eval_episodes=cfg.eval_episodes, deterministic=True, return_episode_rewards=True
+                )
+                eval_wall = time.perf_counter() - t0
+                self.eval_time += eval_wall
+                row = {
+                    "algo": cfg.algo,
+                    "seed": cfg.seed,
+                    "timesteps": self.num_timesteps,
+                    "mean_return": float(np.mean(returns)),
+                    "std_return": float(np.std(returns)),
+                    "train_wall_s": time.perf_counter() - self.start - self.eval_time,
+                    "eval_wall_s": eval_wall,
+                }
+                with open(tmp_path, "a", newline="") as f:
+                    writer = csv.DictWriter(f, fieldnames=RUN_FIELDS)
+                    if f.tell() == 0:
+                        writer.writeheader()
+                    writer.writerow(row)
+            return True
+
+    if os.path.exists(tmp_path):
+        os.remove(tmp_path)
+    model.learn(cfg.budget, callback=PeriodicEval())
+    latency = {n: action_latency_ms(model, cfg.env_id, n) for n in (1, 8)}
+    with open(os.path.join(runs_dir, f"{cfg.algo}_seed{cfg.seed}.json"), "w") as f:
+        json.dump({"act_ms_batch1": latency[1], "act_ms_batch8": latency[8]}, f)
+    os.replace(tmp_path, path)  # a run file exists only once the run is complete
+    return path
+
+
+def read_runs(out_dir: str) -> dict[tuple[str, int], list[dict[str, float]]]:
+    runs: dict[tuple[str, int], list[dict[str, float]]] = {}
+    runs_dir = os.path.join(out_dir, "runs")
+    if not os.path.isdir(runs_dir):
+        return runs
+    for name in sorted(os.listdir(runs_dir)):
+        if not name.endswith(".csv"):
+            continue
+        with open(os.path.join(runs_dir, name)) as f:
+            rows = list(csv.DictReader(f))
+        if rows:
+            key = (rows[0]["algo"], int(rows[0]["seed"]))
+            runs[key] = [{k: float(v) for k, v in row.items() if k != "algo"} for row in rows]
+    return runs
+
+
+def summarize_run(rows: list[dict[str, float]], threshold: float | None) -> dict[str, float]:
+    """Steps and training wall-clock to the first evaluation at or above ``threshold`` (inf if never)."""
+    steps, wall = float("inf"), float("inf")
+    if threshold is not None:
+        for row in rows:
+            if row["mean_return"] >= threshold:
+                steps, wall = row["timesteps"], row["train_wall_s"]
+                break
+    return {
+        "steps_to_threshold": steps,
+        "train_wall_to_threshold_s": wall,
+        "final_return": rows[-1]["mean_return"],
+        "train_wall_s": rows[-1]["train_wall_s"],
+    }
+
+
+def _median_range(values: Sequence[float], fmt: str = "{:.0f}") -> str:
+    finite = [v for v in values if np.isfinite(v)]
+    if not values:
+        return "-"
+    med = statistics.median(values)  # inf counts as 'not reached' and can be the median
+    med_s = fmt.format(med) if np.isfinite(med) else "not reached"
+    rng = f"{fmt.format(min(finite))}-{fmt.format(max(finite))}" if finite else "-"
+    return f"{med_s} [{rng}]"
+
+
+def summarize(out_dir: str, threshold: float | None, algos: Sequence[str]) -> str:
+    """Write ``summary.csv`` and ``summary.md`` and return the markdown table."""
+    runs = read_runs(out_dir)
+    rows = []
+    for (algo, seed), run in sorted(runs.items()):
+        summary: dict[str, Any] = {"algo": algo, "seed": seed, **summarize_run(run, threshold)}
+        latency_path = os.path.join(out_dir, "runs", f"{algo}_seed{seed}.json")
+        if os.path.exists(latency_path):
+            with open(latency_path) as f:
+                summary.update(json.load(f))
+        rows.append(summary)
+    with open(os.path.join(out_dir, "summary.csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=SUMMARY_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+
+    lines = [
+        "| algo | seeds | reached | steps to threshold, median [range] | train wall-clock to threshold (s) "
+        "| final return, median [range] | train wall-clock (s) | ms/action, 1 env | ms/action, 8 envs |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    ordered = [a for a in algos if any(r["algo"] == a for r in rows)] + sorted(
+        {r["algo"] for r in rows} - set(algos)
+    )
+    for algo in ordered:
+        sub = [r for r in rows if r["algo"] == algo]
+        reached = sum(np.isfinite(r["steps_to_threshold"]) for r in sub)
+        lines.append(
+            f"| {algo} | {len(sub)} | {reached}/{len(sub)} "
+            f"| {_median_range([r['steps_to_threshold'] for r in sub])} "
+            f"| {_median_range([r['train_wall_to_threshold_s'] for r in sub])} "
+            f"| {_median_range([r['final_return'] for r in sub], '{:.1f}')} "
+            f"| {_median_range([r['train_wall_s'] for r in sub])} "
+            f"| {_median_range([r.get('act_ms_batch1', float('nan')) for r in sub], '{:.2f}')} "
+            f"| {_median_range([r.get('act_ms_batch8', float('nan')) for r in sub], '{:.2f}')} |"
+        )
+    table = "\n".join(lines)
+    with open(os.path.join(out_dir, "summary.md"), "w") as f:
+        f.write(table + "\n")
+    return table
+
+
+def plot(out_dir: str, env_id: str, threshold: float | None, algos: Sequence[str]) -> str:
+    """Learning curves: median over seeds with the min-max band, one line per algorithm."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = read_runs(out_dir)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for algo in sorted({a for a, _ in runs}, key=lambda a: (a not in algos, a)):
+        curves = [run for (a, _), run in runs.items() if a == algo]
+        length = min(len(c) for c in curves)
+        steps = np.array([row["timesteps"] for row in curves[0][:length]])
+        values = np.array([[row["mean_return"] for row in c[:length]] for c in curves])
+        ax.plot(steps, np.median(values, axis=0), label=f"{algo} (median of {len(curves)} seeds)")
+        ax.fill_between(steps, values.min(axis=0), values.max(axis=0), alpha=0.2)
+    if threshold is not None:
+        ax.axhline(threshold, color="gray", linestyle="--", linewidth=1, label=f"threshold {threshold:g}")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("mean evaluation return (deterministic)")
+    ax.set_title(env_id)
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = os.path.join(out_dir, "learning_curve.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", required=True, help="Gymnasium env id, e.g. InvertedPendulum-v5")
+    parser.add_argument("--algos", nargs="+", default=["dvpmc", "sac", "td3"], help="dvpmc, sac, td3")
+    parser.add_argument("--seeds", type=int, default=5, help="number of seeds, 0..n-1")
+    parser.add_argument("--budget", type=int, default=10_000, help="env steps per run (same for all algos)")
+    parser.add_argument("--eval-freq", type=int, default=500)
+    parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument("--threshold", type=float, default=None, help="return that counts as solved")
+    parser.add_argument("--workers", type=int, default=2, help="parallel processes")
+    parser.add_argument("--out", default=None, help="output folder (default benchmarks/<env>)")
+    parser.add_argument(
+        "--algo-kwargs", type=json.loads, default={}, help='JSON per algo, e.g. \'{"dvpmc": {"horizon": 15}}\''
+    )
+    parser.add_argument("--summarize-only", action="store_true", help="rebuild table and plot from existing runs")
+    args = parser.parse_args(argv)
+    if args.seeds < 1 or args.budget < 1 or args.eval_freq < 1 or args.eval_episodes < 1:
+        parser.error("--seeds, --budget, --eval-freq and --eval-episodes must be >= 1")
+    unknown = set(args.algos) - {"dvpmc", "sac", "td3"}
+    if unknown:
+        parser.error(f"unknown algos {sorted(unknown)}; supported: dvpmc, sac, td3")
+
+    out_dir = args.out or os.path.join("benchmarks", args.env)
+    os.makedirs(out_dir, exist_ok=True)
+    if not args.summarize_only:
+        done = read_runs(out_dir)
+        configs = [
+            RunConfig(algo, seed, args.env, args.budget, args.eval_freq, args.eval_episodes, out_dir, args.algo_kwargs.get(algo, {}))
+            for algo in args.algos
+            for seed in range(args.seeds)
+            if (algo, seed) not in done
+        ]
+        with open(os.path.join(out_dir, "command.json"), "w") as f:
+            json.dump({"argv": list(argv) if argv is not None else None, "args": vars(args), "machine": platform.platform(),
+                       "processor": platform.processor(), "cpu_count": os.cpu_count()}, f, indent=2)
+        with ProcessPoolExecutor(max_workers=args.workers) as pool:
+            for path in pool.map(run_one, configs):
+                print("finished", path, flush=True)
+    print(summarize(out_dir, args.threshold, args.algos))
+    print("plot:", plot(out_dir, args.env, args.threshold, args.algos))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Parts shared by the model-based algorithms: models, normalisation, planners and trajectory scoring."""

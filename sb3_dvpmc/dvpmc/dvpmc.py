@@ -1,0 +1,476 @@
+"""DVPMC: Deep Value-and-Predictive-Model Control as an SB3 off-policy algorithm."""
+
+import io
+import pathlib
+import time
+import warnings
+from collections.abc import Iterable
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
+from torch.nn import functional as F
+
+from sb3_dvpmc.common.buffer_utils import buffer_transitions
+from sb3_dvpmc.common.planners import PLANNERS
+from sb3_dvpmc.common.scoring import OBJECTIVES, TransitionFn
+from sb3_dvpmc.dvpmc.policies import DVPMCPolicy, MlpPolicy
+
+SelfDVPMC = TypeVar("SelfDVPMC", bound="DVPMC")
+
+
+class DVPMC(OffPolicyAlgorithm):
+    """
+    Deep Value-and-Predictive-Model Control (DVPMC).
+
+    Seed 000 (Antonyshyn & Givigi, J Intell Robot Syst 2024, as re-implemented in the course report),
+    Algorithm 1: every action is chosen by a planner (CEM, line 11) that scores imagined trajectories
+    of a learned predictive model of state differences (lines 13, 18-19) with a state-value function
+    learned by TD(0) from the replay buffer (lines 14-16). SB3's machinery does the rest: the replay
+    buffer, rollout collection, ``learning_starts``, ``train_freq``/``gradient_steps``, action noise,
+    callbacks and the logger.
+
+    Differences to the seed, all optional: the default objective ``"reward_value"`` adds a learned
+    reward model (the seed's suggested improvement) and a learned termination classifier that cuts
+    imagined trajectories; ``objective="value", learn_termination=False`` is the seed's objective.
+
+    :param policy: The policy model to use (``"MlpPolicy"`` or :class:`DVPMCPolicy`).
+    :param env: The environment to learn from (if registered in Gym, can be str).
+    :param learning_rate: Learning rate of the value model, a float or a schedule.
+    :param buffer_size: Size of the replay buffer, which is also the dataset D of the predictive model.
+    :param learning_starts: Steps of uniform random actions before planning and learning start.
+    :param batch_size: Minibatch size of each TD update of the value model.
+    :param tau: Polyak coefficient of the value target network.
+    :param gamma: Discount factor (TD targets and trajectory scores).
+    :param train_freq: Update the value model every ``train_freq`` steps (int or ``(n, "step"|"episode")``).
+    :param gradient_steps: TD updates per training round (``-1``: as many as env steps collected).
+    :param action_noise: Optional exploration noise added to the planner's action.
+    :param replay_buffer_class: Replay buffer class (``None``: SB3's ``ReplayBuffer``).
+    :param replay_buffer_kwargs: Keyword arguments of the replay buffer.
+    :param optimize_memory_usage: SB3's memory-efficient replay buffer variant.
+    :param planner: Planner name, one of ``"cem"``.
+    :param objective: Trajectory score, ``"reward_value"`` (default) or ``"value"`` (the seed's).
+    :param horizon: Planning horizon H, at least 1.
+    :param population_size: Action sequences sampled per planner iteration, at least 1.
+    :param n_elites: Elite sequences of CEM, between 1 and ``population_size``.
+    :param n_iterations: Planner iterations per action, at least 1.
+    :param planner_kwargs: Further planner settings (for CEM: ``smoothing``, ``init_std``, ``min_std``).
+    :param model_train_freq: When to fit the predictive, reward and termination models: an int
+        ``N`` (every N env steps) or ``"episode"`` (whenever an episode ended, as in the seed).
+    :param model_gradient_steps: Adam steps per model fit.
+    :param model_batch_size: Minibatch size of model fitting.
+    :param model_learning_rate: Adam learning rate of the models.
+    :param validation_fraction: Fraction of stored transitions held out to report validation loss.
+    :param reward_fn: Known reward ``fn(obs, action, next_obs) -> (batch,)`` on torch tensors, with
+        actions in env units; used instead of the learned reward model.
+    :param termination_fn: Known termination ``fn(obs, action, next_obs) -> (batch,)`` (bool or
+        probability); used instead of the learned termination model.
+    :param learn_termination: Learn a termination classifier on the ``terminated`` flags.
+    :param policy_kwargs: Additional arguments of the policy (network sizes, ``batch_norm``, ...).
+    :param stats_window_size: Window size for the rollout logging.
+    :param tensorboard_log: The log location for TensorBoard (if None, no logging).
+    :param verbose: Verbosity level: 0 none, 1 info, 2 debug.
+    :param seed: Seed for the pseudo random generators (also seeds deterministic planning).
+    :param device: Device (cpu, cuda, ...) on which the code should be run.
+    :param _init_setup_model: Whether or not to build the networks at the creation of the instance.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
+    policy: DVPMCPolicy
+
+    def __init__(
+        self,
+        policy: str | type[DVPMCPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 1e-3,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 500,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        planner: str = "cem",
+        objective: str = "reward_value",
+        horizon: int = 10,
+        population_size: int = 256,
+        n_elites: int = 25,
+        n_iterations: int = 3,
+        planner_kwargs: dict[str, Any] | None = None,
+        model_train_freq: int | str = 250,
+        model_gradient_steps: int = 250,
+        model_batch_size: int = 256,
+        model_learning_rate: float = 1e-3,
+        validation_fraction: float = 0.1,
+        reward_fn: TransitionFn | None = None,
+        termination_fn: TransitionFn | None = None,
+        learn_termination: bool = True,
+        policy_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        # Invalid hyperparameters fail before any environment is built or any training starts.
+        self._check_hyperparameters(
+            planner=planner,
+            objective=objective,
+            horizon=horizon,
+            population_size=population_size,
+            n_elites=n_elites,
+            n_iterations=n_iterations,
+            model_train_freq=model_train_freq,
+            model_gradient_steps=model_gradient_steps,
+            model_batch_size=model_batch_size,
+            validation_fraction=validation_fraction,
+            gamma=gamma,
+            tau=tau,
+        )
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size,
+            learning_starts,
+            batch_size,
+            tau,
+            gamma,
+            train_freq,
+            gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            supported_action_spaces=None,  # checked below, with a ValueError that says what is supported
+            support_multi_env=True,
+        )
+        self.planner = planner
+        self.objective = objective
+        self.horizon = horizon
+        self.population_size = population_size
+        self.n_elites = n_elites
+        self.n_iterations = n_iterations
+        self.planner_kwargs = dict(planner_kwargs or {})
+        self.model_train_freq = model_train_freq
+        self.model_gradient_steps = model_gradient_steps
+        self.model_batch_size = model_batch_size
+        self.model_learning_rate = model_learning_rate
+        self.validation_fraction = validation_fraction
+        self.reward_fn = reward_fn
+        self.termination_fn = termination_fn
+        self.learn_termination = learn_termination
+
+        self._last_model_fit_step = -1
+        self._episodes_since_model_fit = 0
+        self._n_model_fits = 0
+        self._n_skipped_updates = 0
+        self._planning_time = 0.0
+        self._planning_calls = 0
+
+        if self.env is not None:
+            self._check_spaces(self.observation_space, self.action_space, self.replay_buffer_class)
+
+        if _init_setup_model:
+            self._setup_model()
+
+    @staticmethod
+    def _check_hyperparameters(**params: Any) -> None:
+        def bad(name: str, requirement: str) -> ValueError:
+            return ValueError(f"Invalid DVPMC hyperparameter {name}={params[name]!r}: {requirement}")
+
+        def is_int(value: Any) -> bool:
+            return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+        if params["planner"] not in PLANNERS:
+            raise bad("planner", f"supported planners are {sorted(PLANNERS)}")
+        if params["objective"] not in OBJECTIVES:
+            raise bad("objective", f"supported objectives are {list(OBJECTIVES)}")
+        for name in ("horizon", "population_size", "n_iterations", "model_gradient_steps", "model_batch_size"):
+            if not is_int(params[name]) or params[name] < 1:
+                raise bad(name, "it must be an integer >= 1")
+        if not is_int(params["n_elites"]) or not 1 <= params["n_elites"] <= params["population_size"]:
+            raise bad("n_elites", f"it must be an integer between 1 and population_size={params['population_size']}")
+        freq = params["model_train_freq"]
+        if not (freq == "episode" or (is_int(freq) and freq >= 1)):
+            raise bad("model_train_freq", "it must be an integer >= 1 (env steps) or 'episode'")
+        if not 0.0 <= params["validation_fraction"] < 1.0:
+            raise bad("validation_fraction", "it must be in [0, 1)")
+        if not 0.0 <= params["gamma"] <= 1.0:
+            raise bad("gamma", "it must be in [0, 1]")
+        if not 0.0 < params["tau"] <= 1.0:
+            raise bad("tau", "it must be in (0, 1]")
+
+    @staticmethod
+    def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space, replay_buffer_class: Any) -> None:
+        if not isinstance(action_space, spaces.Box):
+            raise ValueError(
+                f"DVPMC does not support the action space {action_space} ({type(action_space).__name__}): "
+                "only continuous gymnasium.spaces.Box action spaces are supported."
+            )
+        if isinstance(observation_space, spaces.Dict):
+            if replay_buffer_class is not None and issubclass(replay_buffer_class, HerReplayBuffer):
+                raise ValueError(
+                    "DVPMC does not support goal-based Dict observations with HerReplayBuffer yet; "
+                    "supported: flat Box observations."
+                )
+            raise ValueError(
+                f"DVPMC does not support the Dict observation space {observation_space} without HerReplayBuffer: "
+                "supported are flat Box observations (goal-based Dict observations will need HerReplayBuffer)."
+            )
+        if not isinstance(observation_space, spaces.Box):
+            raise ValueError(
+                f"DVPMC does not support the observation space {observation_space} ({type(observation_space).__name__}): "
+                "only flat gymnasium.spaces.Box observations are supported."
+            )
+        if is_image_space(observation_space, check_channels=False) or len(observation_space.shape) != 1:
+            raise ValueError(
+                f"DVPMC does not support image or multi-dimensional observations {observation_space}: "
+                "only flat (1-D) Box observations are supported."
+            )
+
+    def _setup_model(self) -> None:
+        self.policy_kwargs.update(
+            dict(
+                gamma=self.gamma,
+                objective=self.objective,
+                planner=self.planner,
+                planner_kwargs=dict(
+                    horizon=self.horizon,
+                    population_size=self.population_size,
+                    n_elites=self.n_elites,
+                    n_iterations=self.n_iterations,
+                    **self.planner_kwargs,
+                ),
+                model_learning_rate=self.model_learning_rate,
+                reward_fn=self.reward_fn,
+                termination_fn=self.termination_fn,
+                learn_termination=self.learn_termination,
+                planner_seed=0 if self.seed is None else int(self.seed),
+            )
+        )
+        super()._setup_model()
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer", "policy.model_optimizer"], []
+
+    # ------------------------------------------------------------------ acting
+    def _sample_action(
+        self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
+        start = time.perf_counter()
+        planned = self.num_timesteps >= learning_starts
+        action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
+        if planned:
+            self._planning_time += time.perf_counter() - start
+            self._planning_calls += 1
+        return action, buffer_action
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        # Non-finite data would poison every model fitted on the buffer: refuse them at the door.
+        if not np.all(np.isfinite(reward)):
+            raise ValueError(f"The environment returned a non-finite reward {reward} at timestep {self.num_timesteps}.")
+        if not np.all(np.isfinite(np.asarray(new_obs, dtype=np.float64))):
+            raise ValueError(f"The environment returned a non-finite observation at timestep {self.num_timesteps}.")
+        for info in infos:
+            terminal = info.get("terminal_observation")
+            if terminal is not None and not np.all(np.isfinite(np.asarray(terminal, dtype=np.float64))):
+                raise ValueError(f"The environment returned a non-finite terminal observation at timestep {self.num_timesteps}.")
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        done_idx = np.flatnonzero(dones).tolist()
+        if done_idx:
+            self._episodes_since_model_fit += len(done_idx)
+            self.policy.planner.reset(done_idx, n_envs=len(dones))
+
+    # ---------------------------------------------------------------- learning
+    def _model_fit_due(self) -> bool:
+        if self._last_model_fit_step < 0:
+            return True
+        if self.model_train_freq == "episode":
+            return self._episodes_since_model_fit > 0
+        assert isinstance(self.model_train_freq, int)
+        return self.num_timesteps - self._last_model_fit_step >= self.model_train_freq
+
+    def fit_models(self) -> dict[str, float]:
+        """
+        Fit the predictive model (and the reward and termination models) on the stored transitions
+        (seed 000, Algorithm 1 lines 18-19), with a held-out validation split.
+
+        :return: The logged losses.
+        """
+        assert self.replay_buffer is not None
+        policy = self.policy
+        data = buffer_transitions(self.replay_buffer, self._vec_normalize_env)
+        n_total = len(data["obs"])
+        if n_total == 0:
+            return {}
+        # A fixed pseudo-random split: transition i is in the validation set at every fit.
+        is_val = np.random.default_rng(12345).random(n_total) < self.validation_fraction
+        if is_val.all():
+            is_val[:] = False
+        train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)[:10_000]
+
+        obs, actions, next_obs = data["obs"], data["actions"], data["next_obs"]
+        rewards, terminated = data["rewards"], data["terminated"]
+        policy.dynamics.obs_normalizer.set_from_data(obs[train_idx])
+        policy.dynamics.delta_normalizer.set_from_data(next_obs[train_idx] - obs[train_idx])
+        if policy.reward_model is not None:
+            policy.reward_model.obs_normalizer.set_from_data(obs[train_idx])
+            policy.reward_model.reward_normalizer.set_from_data(rewards[train_idx])
+        n_terminal = float(terminated[train_idx].sum())
+        fit_termination = policy.termination_model is not None and n_terminal > 0
+        if fit_termination:
+            assert policy.termination_model is not None
+            policy.termination_model.obs_normalizer.set_from_data(next_obs[train_idx])
+            policy.termination_seen.fill_(True)
+        pos_weight = th.tensor(float(np.clip((len(train_idx) - n_terminal) / max(n_terminal, 1.0), 1.0, 1000.0)), device=self.device)
+
+        def tensor(x: np.ndarray) -> th.Tensor:
+            return th.as_tensor(x, dtype=th.float32, device=self.device)
+
+        t_obs, t_act, t_next, t_rew, t_term = map(tensor, (obs, actions, next_obs, rewards, terminated))
+
+        def losses(idx: th.Tensor) -> dict[str, th.Tensor]:
+            out = {"dynamics": policy.dynamics.loss(t_obs[idx], t_act[idx], t_next[idx])}
+            if policy.reward_model is not None:
+                out["reward"] = policy.reward_model.loss(t_obs[idx], t_act[idx], t_next[idx], t_rew[idx])
+            if fit_termination:
+                assert policy.termination_model is not None
+                out["termination"] = policy.termination_model.loss(t_next[idx], t_term[idx], pos_weight)
+            return out
+
+        policy.set_training_mode(True)
+        train_idx_t = th.as_tensor(train_idx, device=self.device)
+        batch = min(self.model_batch_size, len(train_idx))
+        sums: dict[str, float] = {}
+        n_steps = 0
+        for _ in range(self.model_gradient_steps):
+            idx = train_idx_t[th.randint(len(train_idx), (batch,), device=self.device)]
+            if batch < 2 and policy.batch_norm:
+                break  # batch norm cannot train on one sample
+            parts = losses(idx)
+            loss = sum(parts.values(), th.zeros((), device=self.device))
+            if not th.isfinite(loss):
+                self._skip_update("model fitting")
+                continue
+            policy.model_optimizer.zero_grad()
+            loss.backward()
+            policy.model_optimizer.step()
+            n_steps += 1
+            for key, value in parts.items():
+                sums[key] = sums.get(key, 0.0) + value.item()
+        policy.set_training_mode(False)
+
+        logs = {f"model/{key}_loss": value / max(n_steps, 1) for key, value in sums.items()}
+        if len(val_idx) > 0:
+            with th.no_grad():
+                for key, value in losses(th.as_tensor(val_idx, device=self.device)).items():
+                    logs[f"model/{key}_val_loss"] = value.item()
+        self._last_model_fit_step = self.num_timesteps
+        self._episodes_since_model_fit = 0
+        self._n_model_fits += 1
+        for key, value in logs.items():
+            self.logger.record(key, value)
+        self.logger.record("model/n_fits", self._n_model_fits)
+        self.logger.record("model/n_transitions", n_total)
+        return logs
+
+    def _skip_update(self, what: str) -> None:
+        self._n_skipped_updates += 1
+        if self._n_skipped_updates == 1:
+            warnings.warn(f"DVPMC skipped a {what} update with a non-finite loss; see train/n_skipped_updates in the logs.")
+        self.logger.record("train/n_skipped_updates", self._n_skipped_updates)
+
+    def train(self, gradient_steps: int, batch_size: int = 256) -> None:
+        """
+        Fit the models when due, then ``gradient_steps`` TD(0) updates of the value model
+        (seed 000, Algorithm 1 lines 15-16): the target is :math:`r + \\gamma (1 - d) V_{target}(s')`
+        with :math:`d` the ``terminated`` flag only, so time-limit truncations bootstrap.
+        """
+        assert self.replay_buffer is not None
+        if self._model_fit_due():
+            self.fit_models()
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        value, value_target = self.policy.value, self.policy.value_target
+        losses = []
+        for _ in range(gradient_steps):
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            obs, next_obs = data.observations.float(), data.next_observations.float()
+            with th.no_grad():
+                target = data.rewards.flatten() + (1.0 - data.dones.flatten()) * self.gamma * value_target(next_obs)
+            loss = F.mse_loss(value(obs), target)
+            if not th.isfinite(loss):
+                self._skip_update("value")
+                continue
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+            self.policy.optimizer.step()
+            polyak_update(value.parameters(), value_target.parameters(), self.tau)
+            losses.append(loss.item())
+        self.policy.set_training_mode(False)
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        if losses:
+            self.logger.record("train/value_loss", float(np.mean(losses)))
+        if self._planning_calls:
+            self.logger.record("time/planning_ms", 1000.0 * self._planning_time / self._planning_calls)
+
+    def learn(
+        self: SelfDVPMC,
+        total_timesteps: int,
+        callback: Any = None,
+        log_interval: int = 4,
+        tb_log_name: str = "DVPMC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfDVPMC:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """Save the model (see SB3's ``save``); refuses to write a file whose weights are not finite."""
+        for name, tensor in self.policy.state_dict().items():
+            if isinstance(tensor, th.Tensor) and tensor.is_floating_point() and not th.isfinite(tensor).all():
+                raise ValueError(f"Refusing to save: the policy tensor {name!r} contains NaN or inf values.")
+        super().save(path, exclude=exclude, include=include)

@@ -1,0 +1,232 @@
+"""Policy of DVPMC: the learned models plus the planner that acts through them."""
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from sb3_dvpmc.common.models import PredictiveModel, RewardModel, TerminationModel, ValueModel
+from sb3_dvpmc.common.planners import BasePlanner, make_planner
+from sb3_dvpmc.common.scoring import OBJECTIVES, TrajectoryScorer, TransitionFn
+
+
+class DVPMCPolicy(BasePolicy):
+    """
+    Policy for DVPMC: predictive model, value model (with its target), optional reward and
+    termination models, and a sampling planner that picks every action by scoring imagined
+    trajectories (seed 000, Algorithm 1 line 11).
+
+    ``predict()`` plans; with ``deterministic=True`` the planner's random numbers come from a
+    generator reseeded with ``planner_seed`` at every call, so a model and its saved copy act alike.
+
+    :param observation_space: Observation space (a flat ``Box``).
+    :param action_space: Action space (a ``Box``).
+    :param lr_schedule: Learning-rate schedule of the value model.
+    :param gamma: Discount factor used to score trajectories.
+    :param objective: ``"value"`` or ``"reward_value"`` (see :class:`~sb3_dvpmc.common.scoring.TrajectoryScorer`).
+    :param planner: Planner name (``"cem"``).
+    :param planner_kwargs: Planner settings (``horizon``, ``population_size``, ``n_elites``, ...).
+    :param dynamics_net_arch: Hidden layers of the predictive model.
+    :param value_net_arch: Hidden layers of the value model.
+    :param reward_net_arch: Hidden layers of the reward model.
+    :param termination_net_arch: Hidden layers of the termination classifier.
+    :param activation_fn: Activation of all networks (ReLU, as in the seed).
+    :param batch_norm: Batch normalisation in the predictive model (the seed's choice).
+    :param model_learning_rate: Adam learning rate of the predictive, reward and termination models.
+    :param reward_fn: Known reward ``fn(obs, action, next_obs)`` on torch tensors (env-scale actions);
+        replaces the learned reward model.
+    :param termination_fn: Known termination ``fn(obs, action, next_obs)`` returning booleans or
+        probabilities; replaces the learned termination model.
+    :param learn_termination: Learn a termination classifier when no ``termination_fn`` is given.
+    :param planner_seed: Seed of the planner's generator for deterministic predictions.
+    :param optimizer_class: Optimiser class (Adam by default).
+    :param optimizer_kwargs: Extra keyword arguments of the optimisers.
+    :param normalize_images: Unused (images are not supported), kept for SB3's interface.
+    """
+
+    termination_seen: th.Tensor
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        gamma: float = 0.99,
+        objective: str = "reward_value",
+        planner: str = "cem",
+        planner_kwargs: dict[str, Any] | None = None,
+        dynamics_net_arch: list[int] | None = None,
+        value_net_arch: list[int] | None = None,
+        reward_net_arch: list[int] | None = None,
+        termination_net_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        batch_norm: bool = False,
+        model_learning_rate: float = 1e-3,
+        reward_fn: TransitionFn | None = None,
+        termination_fn: TransitionFn | None = None,
+        learn_termination: bool = True,
+        planner_seed: int = 0,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = False,
+    ) -> None:
+        super().__init__(
+            observation_space,
+            action_space,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            normalize_images=normalize_images,
+            squash_output=True,
+        )
+        if objective not in OBJECTIVES:
+            raise ValueError(f"Unknown objective={objective!r}; supported objectives: {list(OBJECTIVES)}")
+        assert isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)
+        self.gamma = gamma
+        self.objective = objective
+        self.planner_name = planner
+        self.planner_kwargs = dict(planner_kwargs or {})
+        self.dynamics_net_arch = list(dynamics_net_arch or [200, 200])
+        self.value_net_arch = list(value_net_arch or [256, 256])
+        self.reward_net_arch = list(reward_net_arch or [200, 200])
+        self.termination_net_arch = list(termination_net_arch or [64, 64])
+        self.activation_fn = activation_fn
+        self.batch_norm = batch_norm
+        self.model_learning_rate = model_learning_rate
+        self.reward_fn = reward_fn
+        self.termination_fn = termination_fn
+        self.learn_termination = learn_termination
+        self.planner_seed = planner_seed
+
+        obs_dim = int(np.prod(observation_space.shape))
+        action_dim = int(np.prod(action_space.shape))
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.planner: BasePlanner = make_planner(planner, action_dim, **self.planner_kwargs)
+        self._action_low = th.as_tensor(action_space.low, dtype=th.float32)
+        self._action_high = th.as_tensor(action_space.high, dtype=th.float32)
+
+        self.dynamics = PredictiveModel(obs_dim, action_dim, self.dynamics_net_arch, activation_fn, batch_norm)
+        self.value = ValueModel(obs_dim, self.value_net_arch, activation_fn)
+        self.value_target = ValueModel(obs_dim, self.value_net_arch, activation_fn)
+        self.value_target.load_state_dict(self.value.state_dict())
+        self.value_target.requires_grad_(False)
+        self.reward_model = RewardModel(obs_dim, action_dim, self.reward_net_arch, activation_fn) if reward_fn is None else None
+        self.termination_model = (
+            TerminationModel(obs_dim, self.termination_net_arch, activation_fn)
+            if termination_fn is None and learn_termination
+            else None
+        )
+        # An untrained classifier predicts p = 0.5 everywhere: only trust it once terminations were seen.
+        self.register_buffer("termination_seen", th.zeros((), dtype=th.bool))
+
+        self.optimizer = optimizer_class(self.value.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+        model_params = list(self.dynamics.parameters())
+        for extra in (self.reward_model, self.termination_model):
+            if extra is not None:
+                model_params += list(extra.parameters())
+        self.model_optimizer = optimizer_class(model_params, lr=model_learning_rate, **self.optimizer_kwargs)  # type: ignore[call-arg]
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dict(
+                gamma=self.gamma,
+                objective=self.objective,
+                planner=self.planner_name,
+                planner_kwargs=self.planner_kwargs,
+                dynamics_net_arch=self.dynamics_net_arch,
+                value_net_arch=self.value_net_arch,
+                reward_net_arch=self.reward_net_arch,
+                termination_net_arch=self.termination_net_arch,
+                activation_fn=self.activation_fn,
+                batch_norm=self.batch_norm,
+                model_learning_rate=self.model_learning_rate,
+                reward_fn=self.reward_fn,
+                termination_fn=self.termination_fn,
+                learn_termination=self.learn_termination,
+                planner_seed=self.planner_seed,
+                optimizer_class=self.optimizer_class,
+                optimizer_kwargs=self.optimizer_kwargs,
+                lr_schedule=self._dummy_schedule,
+            )
+        )
+        return data
+
+    # The planner's warm start travels with state_dict(), hence with save()/load().
+    def get_extra_state(self) -> dict[str, th.Tensor]:
+        return self.planner.get_state()
+
+    def set_extra_state(self, state: Any) -> None:
+        self.planner.set_state(dict(state), device=self.termination_seen.device)
+
+    def _env_action(self, scaled_action: th.Tensor) -> th.Tensor:
+        low, high = self._action_low.to(scaled_action.device), self._action_high.to(scaled_action.device)
+        return low + 0.5 * (scaled_action + 1.0) * (high - low)
+
+    def make_scorer(self) -> TrajectoryScorer:
+        """The trajectory scorer for the current models and settings."""
+        if self.reward_fn is not None:
+            user_reward = self.reward_fn
+
+            def reward_fn(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+                return user_reward(obs, self._env_action(action), next_obs).float()
+
+        else:
+            assert self.reward_model is not None
+            reward_fn = self.reward_model
+
+        termination_fn: TransitionFn | None = None
+        if self.termination_fn is not None:
+            user_termination = self.termination_fn
+
+            def termination_fn(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+                return user_termination(obs, self._env_action(action), next_obs).float()
+
+        elif self.termination_model is not None and bool(self.termination_seen):
+            model = self.termination_model
+
+            def termination_fn(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+                return model(next_obs)
+
+        return TrajectoryScorer(self.dynamics, self.value, reward_fn, termination_fn, self.objective, self.gamma)
+
+    def plan(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
+        """Plan actions in ``[-1, 1]`` for a batch of raw observations ``(n_envs, obs_dim)``."""
+        generator = None
+        if deterministic:
+            generator = th.Generator(device=obs.device)
+            generator.manual_seed(self.planner_seed)
+        return self.planner.plan(obs, self.make_scorer(), generator=generator)
+
+    def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
+        return self._predict(obs, deterministic=deterministic)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        assert isinstance(observation, th.Tensor)
+        obs = observation.float().reshape(observation.shape[0], -1)
+        return self.plan(obs, deterministic=deterministic)
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        Plan an action (see SB3's ``BasePolicy.predict``); ``episode_start`` drops the warm start of
+        the envs whose episode begins.
+        """
+        if not isinstance(observation, dict) and not np.all(np.isfinite(np.asarray(observation, dtype=np.float64))):
+            raise ValueError("predict() got a non-finite observation (NaN or inf); DVPMC plans only from finite states.")
+        if episode_start is not None:
+            starts = np.asarray(episode_start).reshape(-1)
+            if starts.any():
+                self.planner.reset(np.flatnonzero(starts).tolist(), n_envs=len(starts))
+        return super().predict(observation, state, episode_start, deterministic)
+
+
+MlpPolicy = DVPMCPolicy
