@@ -201,9 +201,7 @@ def summarize(out_dir: str, threshold: float | None, algos: Sequence[str]) -> st
         "| final return, median [range] | train wall-clock (s) | ms/action, 1 env | ms/action, 8 envs |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    ordered = [a for a in algos if any(r["algo"] == a for r in rows)] + sorted(
-        {r["algo"] for r in rows} - set(algos)
-    )
+    ordered = [a for a in algos if any(r["algo"] == a for r in rows)] + sorted({r["algo"] for r in rows} - set(algos))
     for algo in ordered:
         sub = [r for r in rows if r["algo"] == algo]
         reached = sum(np.isfinite(r["steps_to_threshold"]) for r in sub)
@@ -279,14 +277,25 @@ def main(argv: Sequence[str] | None = None) -> None:
     if not args.summarize_only:
         done = read_runs(out_dir)
         configs = [
-            RunConfig(algo, seed, args.env, args.budget, args.eval_freq, args.eval_episodes, out_dir, args.algo_kwargs.get(algo, {}))
+            RunConfig(
+                algo, seed, args.env, args.budget, args.eval_freq, args.eval_episodes, out_dir, args.algo_kwargs.get(algo, {})
+            )
             for algo in args.algos
             for seed in range(args.seeds)
             if (algo, seed) not in done
         ]
         with open(os.path.join(out_dir, "command.json"), "w") as f:
-            json.dump({"argv": list(argv) if argv is not None else None, "args": vars(args), "machine": platform.platform(),
-                       "processor": platform.processor(), "cpu_count": os.cpu_count()}, f, indent=2)
+            json.dump(
+                {
+                    "argv": list(argv) if argv is not None else None,
+                    "args": vars(args),
+                    "machine": platform.platform(),
+                    "processor": platform.processor(),
+                    "cpu_count": os.cpu_count(),
+                },
+                f,
+                indent=2,
+            )
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             for path in pool.map(run_one, configs):
                 print("finished", path, flush=True)

@@ -111,7 +111,7 @@ class CEMPlanner(BasePlanner):
         n_elites: int = 25,
         n_iterations: int = 3,
         smoothing: float = 0.1,
-        init_std: float = 0.5,
+        init_std: float = 0.25,
         min_std: float = 0.05,
     ) -> None:
         super().__init__(action_dim, horizon)

@@ -10,6 +10,7 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
@@ -95,10 +96,10 @@ class DVPMC(OffPolicyAlgorithm):
         buffer_size: int = 1_000_000,
         learning_starts: int = 500,
         batch_size: int = 256,
-        tau: float = 0.005,
+        tau: float = 0.02,
         gamma: float = 0.99,
         train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 1,
+        gradient_steps: int = 2,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -141,6 +142,11 @@ class DVPMC(OffPolicyAlgorithm):
             gamma=gamma,
             tau=tau,
         )
+        # Unsupported spaces fail with DVPMC's message, before SB3's own checks (e.g. its advice to use
+        # a MultiInputPolicy for Dict observations, which DVPMC does not have).
+        if env is not None:
+            env = maybe_make_env(env, verbose)
+            self._check_spaces(env.observation_space, env.action_space, replay_buffer_class)
         super().__init__(
             policy,
             env,
@@ -304,7 +310,9 @@ class DVPMC(OffPolicyAlgorithm):
         for info in infos:
             terminal = info.get("terminal_observation")
             if terminal is not None and not np.all(np.isfinite(np.asarray(terminal, dtype=np.float64))):
-                raise ValueError(f"The environment returned a non-finite terminal observation at timestep {self.num_timesteps}.")
+                raise ValueError(
+                    f"The environment returned a non-finite terminal observation at timestep {self.num_timesteps}."
+                )
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         done_idx = np.flatnonzero(dones).tolist()
         if done_idx:
@@ -352,7 +360,9 @@ class DVPMC(OffPolicyAlgorithm):
             assert policy.termination_model is not None
             policy.termination_model.obs_normalizer.set_from_data(next_obs[train_idx])
             policy.termination_seen.fill_(True)
-        pos_weight = th.tensor(float(np.clip((len(train_idx) - n_terminal) / max(n_terminal, 1.0), 1.0, 1000.0)), device=self.device)
+        pos_weight = th.tensor(
+            float(np.clip((len(train_idx) - n_terminal) / max(n_terminal, 1.0), 1.0, 1000.0)), device=self.device
+        )
 
         def tensor(x: np.ndarray) -> th.Tensor:
             return th.as_tensor(x, dtype=th.float32, device=self.device)
@@ -386,15 +396,15 @@ class DVPMC(OffPolicyAlgorithm):
             loss.backward()
             policy.model_optimizer.step()
             n_steps += 1
-            for key, value in parts.items():
-                sums[key] = sums.get(key, 0.0) + value.item()
+            for key, part in parts.items():
+                sums[key] = sums.get(key, 0.0) + part.item()
         policy.set_training_mode(False)
 
-        logs = {f"model/{key}_loss": value / max(n_steps, 1) for key, value in sums.items()}
+        logs = {f"model/{key}_loss": total / max(n_steps, 1) for key, total in sums.items()}
         if len(val_idx) > 0:
             with th.no_grad():
-                for key, value in losses(th.as_tensor(val_idx, device=self.device)).items():
-                    logs[f"model/{key}_val_loss"] = value.item()
+                for key, val_loss in losses(th.as_tensor(val_idx, device=self.device)).items():
+                    logs[f"model/{key}_val_loss"] = val_loss.item()
         self._last_model_fit_step = self.num_timesteps
         self._episodes_since_model_fit = 0
         self._n_model_fits += 1

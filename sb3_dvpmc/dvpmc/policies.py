@@ -91,7 +91,7 @@ class DVPMCPolicy(BasePolicy):
         self.planner_kwargs = dict(planner_kwargs or {})
         self.dynamics_net_arch = list(dynamics_net_arch or [200, 200])
         self.value_net_arch = list(value_net_arch or [256, 256])
-        self.reward_net_arch = list(reward_net_arch or [200, 200])
+        self.reward_net_arch = list(reward_net_arch or [64, 64])
         self.termination_net_arch = list(termination_net_arch or [64, 64])
         self.activation_fn = activation_fn
         self.batch_norm = batch_norm
@@ -113,7 +113,9 @@ class DVPMCPolicy(BasePolicy):
         self.value_target = ValueModel(obs_dim, self.value_net_arch, activation_fn)
         self.value_target.load_state_dict(self.value.state_dict())
         self.value_target.requires_grad_(False)
-        self.reward_model = RewardModel(obs_dim, action_dim, self.reward_net_arch, activation_fn) if reward_fn is None else None
+        self.reward_model = (
+            RewardModel(obs_dim, action_dim, self.reward_net_arch, activation_fn) if reward_fn is None else None
+        )
         self.termination_model = (
             TerminationModel(obs_dim, self.termination_net_arch, activation_fn)
             if termination_fn is None and learn_termination

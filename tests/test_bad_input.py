@@ -1,0 +1,157 @@
+"""Bad input: unsupported spaces, invalid hyperparameters and non-finite data fail loudly with ValueError."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
+
+from sb3_dvpmc import DVPMC
+
+from .helpers import ToyEnv, tiny_kwargs
+
+BOX_OBS = spaces.Box(-1.0, 1.0, (3,), np.float32)
+BOX_ACT = spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+
+@pytest.mark.parametrize(
+    "action_space, match",
+    [
+        (spaces.MultiDiscrete([3, 2]), "MultiDiscrete"),
+        (spaces.MultiBinary(3), "MultiBinary"),
+        (spaces.Discrete(4), "Discrete"),
+    ],
+)
+def test_non_box_action_spaces_are_rejected(action_space, match):
+    with pytest.raises(ValueError, match=rf"action space.*\({match}\).*continuous"):
+        DVPMC("MlpPolicy", ToyEnv(BOX_OBS, action_space))
+
+
+def test_discrete_cartpole_is_rejected():
+    with pytest.raises(ValueError, match=r"action space Discrete\(2\)"):
+        DVPMC("MlpPolicy", "CartPole-v1")
+
+
+def test_image_observations_are_rejected():
+    env = ToyEnv(spaces.Box(0, 255, (64, 64, 3), np.uint8), BOX_ACT)
+    with pytest.raises(ValueError, match="image or multi-dimensional observations"):
+        DVPMC("MlpPolicy", env)
+
+
+def test_multi_dimensional_observations_are_rejected():
+    env = ToyEnv(spaces.Box(-1.0, 1.0, (4, 2), np.float32), BOX_ACT)
+    with pytest.raises(ValueError, match="multi-dimensional observations"):
+        DVPMC("MlpPolicy", env)
+
+
+def test_non_box_observations_are_rejected():
+    with pytest.raises(ValueError, match=r"observation space Discrete\(5\)"):
+        DVPMC("MlpPolicy", ToyEnv(spaces.Discrete(5), BOX_ACT))
+
+
+DICT_OBS = spaces.Dict(
+    {
+        "observation": spaces.Box(-1.0, 1.0, (3,), np.float32),
+        "achieved_goal": spaces.Box(-1.0, 1.0, (2,), np.float32),
+        "desired_goal": spaces.Box(-1.0, 1.0, (2,), np.float32),
+    }
+)
+
+
+def test_dict_observations_without_her_are_rejected():
+    with pytest.raises(ValueError, match="Dict observation space.*without HerReplayBuffer"):
+        DVPMC("MlpPolicy", ToyEnv(DICT_OBS, BOX_ACT))
+
+
+def test_dict_observations_with_her_are_rejected():
+    with pytest.raises(ValueError, match="goal-based Dict observations with HerReplayBuffer"):
+        DVPMC("MlpPolicy", ToyEnv(DICT_OBS, BOX_ACT), replay_buffer_class=HerReplayBuffer)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"horizon": 0}, r"horizon=0"),
+        ({"horizon": 2.5}, r"horizon=2\.5"),
+        ({"population_size": 0}, r"population_size=0"),
+        ({"population_size": 8, "n_elites": 9}, r"n_elites=9.*population_size=8"),
+        ({"n_elites": 0}, r"n_elites=0"),
+        ({"n_iterations": 0}, r"n_iterations=0"),
+        ({"objective": "reward"}, r"objective='reward'"),
+        ({"planner": "mppi"}, r"planner='mppi'"),
+        ({"model_train_freq": 0}, r"model_train_freq=0"),
+        ({"model_train_freq": "step"}, r"model_train_freq='step'"),
+        ({"model_gradient_steps": 0}, r"model_gradient_steps=0"),
+        ({"model_batch_size": True}, r"model_batch_size=True"),
+        ({"validation_fraction": 1.0}, r"validation_fraction=1\.0"),
+        ({"gamma": 1.5}, r"gamma=1\.5"),
+        ({"tau": 0.0}, r"tau=0\.0"),
+    ],
+)
+def test_invalid_hyperparameters_are_rejected(kwargs, match):
+    with pytest.raises(ValueError, match=r"Invalid DVPMC hyperparameter " + match):
+        DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), **kwargs)
+
+
+def test_invalid_planner_setting_is_rejected():
+    with pytest.raises(ValueError, match=r"smoothing=1\.5"):
+        DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), planner_kwargs={"smoothing": 1.5})
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_predict_rejects_non_finite_observations(bad):
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), **tiny_kwargs())
+    obs = np.zeros(3, np.float32)
+    assert model.predict(obs)[0].shape == (2,)
+    obs[1] = bad
+    with pytest.raises(ValueError, match="non-finite observation"):
+        model.predict(obs)
+    with pytest.raises(ValueError, match="non-finite observation"):
+        model.predict(np.stack([np.zeros(3, np.float32), obs]), deterministic=True)
+
+
+@pytest.mark.parametrize("step", [5, 70])  # during the random warm-up and while planning
+def test_learn_rejects_nan_reward(step):
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, nan_reward_at=step), **tiny_kwargs())
+    with pytest.raises(ValueError, match="non-finite reward"):
+        model.learn(100)
+    assert model.replay_buffer.size() == step - 1  # nothing non-finite entered the buffer
+    assert np.all(np.isfinite(model.replay_buffer.rewards))
+
+
+@pytest.mark.parametrize("step", [5, 70])
+def test_learn_rejects_nan_observation(step):
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, nan_obs_at=step), **tiny_kwargs())
+    with pytest.raises(ValueError, match="non-finite observation"):
+        model.learn(100)
+    assert model.replay_buffer.size() == step - 1
+    assert np.all(np.isfinite(model.replay_buffer.observations))
+
+
+def test_learn_rejects_nan_terminal_observation():
+    # The NaN arrives with the last step of an episode: the VecEnv resets, so it is only in the
+    # terminal observation of the info dict.
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, episode_length=10, nan_obs_at=10), **tiny_kwargs())
+    with pytest.raises(ValueError, match="non-finite terminal observation"):
+        model.learn(30)
+
+
+def test_save_refuses_nan_weights(tmp_path):
+    model = DVPMC("MlpPolicy", gym.make("Pendulum-v1"), **tiny_kwargs())
+    model.save(tmp_path / "ok.zip")
+    assert (tmp_path / "ok.zip").exists()
+    with th.no_grad():
+        model.policy.dynamics.net[0].weight[0, 0] = float("nan")
+    for name in ("bad.zip", "bad"):
+        with pytest.raises(ValueError, match=r"Refusing to save.*dynamics\.net\.0\.weight"):
+            model.save(tmp_path / name)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ok.zip"]
+
+
+def test_save_refuses_inf_in_normaliser(tmp_path):
+    model = DVPMC("MlpPolicy", gym.make("Pendulum-v1"), **tiny_kwargs())
+    model.policy.value_target.net[-1].bias.data.fill_(float("inf"))
+    with pytest.raises(ValueError, match="value_target"):
+        model.save(tmp_path / "bad.zip")
+    assert not (tmp_path / "bad.zip").exists()

@@ -1,0 +1,359 @@
+"""Integration tests of DVPMC on real environments: learning, logging, saving, callbacks, vec envs."""
+
+import csv
+import pathlib
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import (
+    BaseCallback,
+    CallbackList,
+    CheckpointCallback,
+    EvalCallback,
+    StopTrainingOnRewardThreshold,
+)
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+from sb3_dvpmc import DVPMC
+from sb3_dvpmc.dvpmc.policies import DVPMCPolicy
+
+from .helpers import ToyEnv, tiny_kwargs
+
+ENV_IDS = ["InvertedPendulum-v5", "Pendulum-v1"]
+
+
+def read_progress(folder: pathlib.Path) -> list[dict[str, str]]:
+    with open(folder / "progress.csv", newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def logged_values(rows: list[dict[str, str]], key: str) -> list[float]:
+    return [float(row[key]) for row in rows if row.get(key) not in (None, "")]
+
+
+def check_actions(actions: np.ndarray, space: gym.spaces.Box, shape: tuple[int, ...]) -> None:
+    assert actions.shape == shape
+    assert np.all(np.isfinite(actions))
+    assert np.all(actions >= space.low - 1e-6) and np.all(actions <= space.high + 1e-6)
+
+
+def sample_observations(env: gym.Env, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` observations of true states (resets of the env with different seeds)."""
+    return np.stack([env.reset(seed=seed + i)[0] for i in range(n)]).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def trained_pendulum(tmp_path_factory) -> tuple[DVPMC, pathlib.Path]:
+    """A DVPMC fitted for a few hundred steps on Pendulum-v1 and saved (with its replay buffer)."""
+    folder = tmp_path_factory.mktemp("pendulum")
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs())
+    model.learn(250)
+    model.save(folder / "model.zip")
+    model.save_replay_buffer(folder / "buffer.pkl")
+    return model, folder
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_short_learn_logs_losses_and_predicts_in_bounds(env_id, tmp_path):
+    model = DVPMC("MlpPolicy", env_id, seed=0, **tiny_kwargs())
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(300, log_interval=1)
+
+    assert model.num_timesteps == 300
+    assert model.replay_buffer.size() == 300
+    assert model._n_model_fits >= 3  # every model_train_freq=50 steps once learning started
+    assert model._n_updates > 0
+    rows = read_progress(tmp_path)
+    for key in ("model/dynamics_loss", "model/dynamics_val_loss", "model/reward_loss", "train/value_loss"):
+        values = logged_values(rows, key)
+        assert values, f"{key} was never logged"
+        assert all(np.isfinite(values))
+    if env_id == "InvertedPendulum-v5":  # episodes end by termination: the classifier is trained
+        assert logged_values(rows, "model/termination_loss")
+        assert model.policy.termination_seen
+    else:  # Pendulum only truncates: no termination is ever learned
+        assert not model.policy.termination_seen
+
+    env = gym.make(env_id)
+    space = env.action_space
+    obs = sample_observations(env, 4)
+    action, state = model.predict(obs[0], deterministic=True)
+    assert state is None
+    check_actions(action, space, space.shape)
+    actions, _ = model.predict(obs, deterministic=False)
+    check_actions(actions, space, (4, *space.shape))
+
+
+def test_seed_objective_without_termination_learns(tmp_path):
+    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=1, objective="value", learn_termination=False, **tiny_kwargs())
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(200, log_interval=1)
+    assert model.policy.reward_model is not None and model.policy.termination_model is None
+    rows = read_progress(tmp_path)
+    assert logged_values(rows, "model/dynamics_loss")
+    assert not logged_values(rows, "model/termination_loss")
+    check_actions(model.predict(np.zeros(4, np.float32), deterministic=True)[0], model.action_space, (1,))
+
+
+def test_known_reward_and_termination_functions(tmp_path):
+    calls = {"reward": 0, "termination": 0}
+
+    def reward_fn(obs, action, next_obs):
+        calls["reward"] += 1
+        return th.ones(obs.shape[0])
+
+    def termination_fn(obs, action, next_obs):
+        calls["termination"] += 1
+        return next_obs[:, 1].abs() > 0.2
+
+    model = DVPMC(
+        "MlpPolicy",
+        "InvertedPendulum-v5",
+        seed=0,
+        reward_fn=reward_fn,
+        termination_fn=termination_fn,
+        **tiny_kwargs(),
+    )
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(120, log_interval=1)
+    assert model.policy.reward_model is None and model.policy.termination_model is None
+    assert calls["reward"] > 0 and calls["termination"] > 0
+    rows = read_progress(tmp_path)
+    assert logged_values(rows, "model/dynamics_loss")
+    assert not logged_values(rows, "model/reward_loss")
+    assert not logged_values(rows, "model/termination_loss")
+
+    # The known functions travel with save()/load().
+    model.save(tmp_path / "known.zip")
+    loaded = DVPMC.load(tmp_path / "known.zip")
+    assert loaded.policy.reward_model is None and loaded.policy.termination_model is None
+    next_obs = th.tensor([[0.0, 0.5, 0.0, 0.0], [0.0, 0.1, 0.0, 0.0]])
+    assert loaded.policy.termination_fn(next_obs, th.zeros(2, 1), next_obs).tolist() == [True, False]
+    obs = np.array([0.0, 0.05, 0.0, 0.0], np.float32)
+    expected, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], expected, atol=1e-6)
+
+
+def test_model_fits_once_per_episode(tmp_path):
+    # InvertedPendulum episodes of random actions last a handful of steps: one fit per train call
+    # at most, and only when an episode ended since the last fit.
+    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_kwargs(model_train_freq="episode", learning_starts=20))
+    model.learn(150)
+    n_fits = model._n_model_fits
+    assert 1 < n_fits < model._n_updates
+    assert n_fits <= model._episode_num + 1  # the first fit, then at most one per finished episode
+
+
+def test_vec_normalize_env_models_see_normalised_data():
+    venv = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0), gamma=0.99)
+    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_kwargs(validation_fraction=0.0))
+    model.learn(150)
+    assert model._vec_normalize_env is venv
+    model.fit_models()
+    # The buffer keeps raw data; the models are fitted on what the planner and the value model see:
+    # observations and rewards normalised by the VecNormalize statistics.
+    n = model.replay_buffer.size()
+    raw_obs = model.replay_buffer.observations[:n, 0]
+    raw_rewards = model.replay_buffer.rewards[:n, 0]
+    norm_obs, norm_rewards = venv.normalize_obs(raw_obs), venv.normalize_reward(raw_rewards)
+    assert not np.allclose(norm_obs.mean(axis=0), raw_obs.mean(axis=0), atol=0.1)
+    assert not np.isclose(norm_rewards.mean(), raw_rewards.mean(), atol=0.1)
+    policy = model.policy
+    np.testing.assert_allclose(policy.dynamics.obs_normalizer.mean.numpy(), norm_obs.mean(axis=0), atol=1e-3)
+    np.testing.assert_allclose(policy.reward_model.obs_normalizer.mean.numpy(), norm_obs.mean(axis=0), atol=1e-3)
+    np.testing.assert_allclose(policy.reward_model.reward_normalizer.mean.item(), norm_rewards.mean(), rtol=1e-3)
+    np.testing.assert_allclose(policy.reward_model.reward_normalizer.var.item(), norm_rewards.var(), rtol=1e-2)
+    check_actions(
+        model.predict(venv.normalize_obs(np.array([[1.0, 0.0, 0.0]])), deterministic=True)[0], venv.action_space, (1, 1)
+    )
+
+
+# --------------------------------------------------------------------------------- save / load
+
+
+def test_save_load_round_trip_gives_identical_predictions(trained_pendulum):
+    model, folder = trained_pendulum
+    loaded = DVPMC.load(folder / "model.zip")
+    assert isinstance(loaded.policy, DVPMCPolicy)
+    assert loaded.horizon == model.horizon and loaded.population_size == model.population_size
+    for (name, a), (_, b) in zip(model.policy.state_dict().items(), loaded.policy.state_dict().items(), strict=True):
+        if isinstance(a, th.Tensor):
+            assert th.equal(a, b), name
+    obs = sample_observations(gym.make("Pendulum-v1"), 5, seed=10)
+    model_state = model.policy.planner.get_state()
+    try:
+        for o in obs:  # same call order on both: the warm start evolves the same way
+            a1, _ = model.predict(o, deterministic=True)
+            a2, _ = loaded.predict(o, deterministic=True)
+            np.testing.assert_allclose(a1, a2, atol=1e-6)
+        a1, _ = model.predict(obs, deterministic=True)
+        a2, _ = loaded.predict(obs, deterministic=True)
+        np.testing.assert_allclose(a1, a2, atol=1e-6)
+    finally:
+        model.policy.planner.set_state(model_state)
+
+
+def test_training_continues_after_load(trained_pendulum):
+    model, folder = trained_pendulum
+    loaded = DVPMC.load(folder / "model.zip", env=gym.make("Pendulum-v1"))
+    assert loaded.num_timesteps == model.num_timesteps == 250
+    loaded.load_replay_buffer(folder / "buffer.pkl")
+    assert loaded.replay_buffer.size() == model.replay_buffer.size() == 250
+    np.testing.assert_array_equal(loaded.replay_buffer.observations[:250], model.replay_buffer.observations[:250])
+    fits = loaded._n_model_fits
+    loaded.learn(60, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 310
+    assert loaded.replay_buffer.size() == 310
+    assert loaded._n_model_fits > fits
+
+
+def test_two_loaded_copies_act_identically(trained_pendulum):
+    _, folder = trained_pendulum
+    first, second = DVPMC.load(folder / "model.zip"), DVPMC.load(folder / "model.zip")
+    obs = sample_observations(gym.make("Pendulum-v1"), 6, seed=20)
+    for o in obs:
+        np.testing.assert_allclose(
+            first.predict(o, deterministic=True)[0], second.predict(o, deterministic=True)[0], atol=1e-6
+        )
+
+
+def test_deterministic_predict_is_repeatable_and_stochastic_is_not(trained_pendulum):
+    _, folder = trained_pendulum
+    model = DVPMC.load(folder / "model.zip")
+    obs = sample_observations(gym.make("Pendulum-v1"), 3, seed=30)
+    model.policy.planner.reset()
+    a1, _ = model.predict(obs, deterministic=True)
+    model.policy.planner.reset()
+    a2, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(a1, a2)
+    th.manual_seed(0)
+    stochastic = []
+    for _ in range(4):
+        model.policy.planner.reset()
+        stochastic.append(model.predict(obs, deterministic=False)[0])
+    assert any(not np.allclose(stochastic[0], s) for s in stochastic[1:])
+
+
+# ------------------------------------------------------------------------------------ callbacks
+
+
+class CountingCallback(BaseCallback):
+    def __init__(self) -> None:
+        super().__init__()
+        self.n_steps = 0
+        self.started = self.ended = False
+
+    def _on_training_start(self) -> None:
+        self.started = True
+
+    def _on_step(self) -> bool:
+        self.n_steps += 1
+        return True
+
+    def _on_training_end(self) -> None:
+        self.ended = True
+
+
+def short_eval_env():
+    return Monitor(gym.make("InvertedPendulum-v5", max_episode_steps=50))
+
+
+def test_eval_and_checkpoint_callbacks_in_callback_list(tmp_path):
+    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_kwargs())
+    eval_callback = EvalCallback(
+        short_eval_env(), eval_freq=100, n_eval_episodes=2, log_path=str(tmp_path / "eval"), verbose=0
+    )
+    checkpoint = CheckpointCallback(save_freq=100, save_path=str(tmp_path / "ckpt"), name_prefix="dvpmc")
+    counter = CountingCallback()
+    model.learn(250, callback=CallbackList([eval_callback, checkpoint, counter]))
+
+    assert counter.started and counter.ended and counter.n_steps == 250
+    assert np.isfinite(eval_callback.last_mean_reward) and eval_callback.last_mean_reward >= 1.0
+    evaluations = np.load(tmp_path / "eval" / "evaluations.npz")
+    np.testing.assert_array_equal(evaluations["timesteps"], [100, 200])
+    assert evaluations["results"].shape == (2, 2)
+    files = sorted(p.name for p in (tmp_path / "ckpt").glob("*.zip"))
+    assert files == ["dvpmc_100_steps.zip", "dvpmc_200_steps.zip"]
+    restored = DVPMC.load(tmp_path / "ckpt" / "dvpmc_200_steps.zip")
+    assert restored.num_timesteps == 200
+
+
+def test_stop_training_on_reward_threshold(tmp_path):
+    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_kwargs())
+    stop = StopTrainingOnRewardThreshold(reward_threshold=0.5)  # any episode returns at least 1
+    eval_callback = EvalCallback(short_eval_env(), eval_freq=100, n_eval_episodes=1, callback_on_new_best=stop)
+    model.learn(2000, callback=eval_callback)
+    assert model.num_timesteps == 100
+
+
+# ------------------------------------------------------------------------------- vec envs, logs
+
+
+def test_two_envs(tmp_path):
+    venv = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
+    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_kwargs())
+    model.learn(300)
+    assert model.num_timesteps == 300
+    assert model.replay_buffer.size() == 150  # transitions per env
+    obs = venv.reset()
+    assert obs.shape == (2, 3)
+    actions, _ = model.predict(obs, deterministic=True)
+    check_actions(actions, venv.action_space, (2, 1))
+    assert "2" in model.policy.planner.get_state()
+    # The batch of 2 does not overwrite the plan kept for single observations.
+    model.predict(obs[0], deterministic=True)
+    assert set(model.policy.planner.get_state()) == {"1", "2"}
+
+
+def test_dummy_vec_env_with_episode_start_resets_warm_start():
+    model = DVPMC("MlpPolicy", DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 2), seed=0, **tiny_kwargs())
+    obs = np.zeros((2, 3), np.float32)
+    obs[:, 0] = 1.0
+    model.predict(obs, deterministic=True)
+    before = model.policy.planner.get_state()["2"]
+    captured = {}
+    planner = model.policy.planner
+    original = planner._optimize
+
+    def spy(obs, init_mean, score_fn, generator):
+        captured["init"] = init_mean.clone()
+        return original(obs, init_mean, score_fn, generator)
+
+    planner._optimize = spy
+    model.predict(obs, episode_start=np.array([True, False]), deterministic=True)
+    assert th.equal(captured["init"][0], th.zeros_like(before[0]))
+    assert th.equal(captured["init"][1], before[1])
+
+
+def test_warm_start_dropped_when_an_episode_ends_during_learning():
+    # Env 0 ends its episodes every 5 steps, env 1 every 7: right after an episode ends, that env's
+    # plan starts from scratch while the other env keeps its shifted plan.
+    venv = DummyVecEnv([lambda: ToyEnv(episode_length=5), lambda: ToyEnv(episode_length=7)])
+    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_kwargs(learning_starts=0, model_gradient_steps=2))
+    planner = model.policy.planner
+    original = planner._optimize
+    init_means = []
+
+    def spy(obs, init_mean, score_fn, generator):
+        init_means.append(init_mean.clone())
+        return original(obs, init_mean, score_fn, generator)
+
+    planner._optimize = spy
+    model.learn(2 * 22)
+    assert len(init_means) == 22
+    for step, init in enumerate(init_means):
+        for env, length in enumerate((5, 7)):
+            starts_fresh = step % length == 0
+            assert bool((init[env] == 0).all()) == starts_fresh, (step, env)
+
+
+def test_tensorboard_log(tmp_path):
+    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, tensorboard_log=str(tmp_path), **tiny_kwargs())
+    model.learn(100, log_interval=1)
+    events = list(tmp_path.glob("DVPMC_1/events.out.tfevents.*"))
+    assert len(events) == 1 and events[0].stat().st_size > 0

@@ -1,0 +1,268 @@
+"""Unit tests of the learned models, the normalisers and the replay-buffer reader."""
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+from torch import nn
+
+from sb3_dvpmc.common.buffer_utils import buffer_transitions
+from sb3_dvpmc.common.models import PredictiveModel, RewardModel, TerminationModel, ValueModel, build_mlp
+from sb3_dvpmc.common.normalization import Normalizer
+
+from .helpers import ToyEnv
+
+# ------------------------------------------------------------------------------------ normaliser
+
+
+def test_normalizer_statistics_and_inverse():
+    rng = np.random.default_rng(0)
+    data = rng.normal(loc=[3.0, -2.0, 0.5], scale=[2.0, 0.1, 5.0], size=(5000, 3)).astype(np.float32)
+    norm = Normalizer((3,))
+    norm.set_from_data(data)
+    np.testing.assert_allclose(norm.mean.numpy(), data.mean(axis=0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(norm.var.numpy(), data.var(axis=0), rtol=1e-3)
+    z = norm.normalize(th.as_tensor(data))
+    np.testing.assert_allclose(z.mean(dim=0).numpy(), 0.0, atol=1e-3)
+    np.testing.assert_allclose(z.std(dim=0).numpy(), 1.0, atol=1e-3)
+    th.testing.assert_close(norm.unnormalize(z), th.as_tensor(data), atol=1e-4, rtol=1e-4)
+
+
+def test_normalizer_ignores_empty_and_rejects_non_finite():
+    norm = Normalizer((2,))
+    norm.set_from_data(np.zeros((0, 2)))
+    assert th.equal(norm.mean, th.zeros(2)) and th.equal(norm.var, th.ones(2))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        norm.set_from_data(np.array([[1.0, np.nan], [0.0, 0.0]]))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        norm.set_from_data(np.array([[1.0, np.inf]]))
+
+
+def test_normalizer_constant_data_is_finite():
+    norm = Normalizer(())
+    norm.set_from_data(np.full(10, 4.0))
+    x = th.tensor([4.0, 5.0])
+    out = norm.normalize(x)
+    assert th.isfinite(out).all() and abs(out[0]) < abs(out[1])
+    th.testing.assert_close(norm.unnormalize(out), x)
+
+
+def test_normalizer_statistics_travel_with_state_dict():
+    norm = Normalizer((2,))
+    norm.set_from_data(np.array([[1.0, 2.0], [3.0, 6.0]]))
+    other = Normalizer((2,))
+    other.load_state_dict(norm.state_dict())
+    assert th.equal(other.mean, norm.mean) and th.equal(other.var, norm.var)
+
+
+# ------------------------------------------------------------------------------------- networks
+
+
+def test_build_mlp_layers():
+    net = build_mlp(5, 3, [8, 4], nn.Tanh, batch_norm=True)
+    linears = [m for m in net if isinstance(m, nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [(5, 8), (8, 4), (4, 3)]
+    assert sum(isinstance(m, nn.BatchNorm1d) for m in net) == 2
+    assert sum(isinstance(m, nn.Tanh) for m in net) == 2
+    assert isinstance(net[-1], nn.Linear)
+    assert not any(isinstance(m, nn.BatchNorm1d) for m in build_mlp(5, 3, [8], nn.ReLU))
+    assert net(th.zeros(7, 5)).shape == (7, 3)
+
+
+def linear_system(seed: int, n: int, obs_dim: int = 4, action_dim: int = 2):
+    rng = np.random.default_rng(seed)
+    a_mat = np.eye(obs_dim) + 0.3 * rng.normal(size=(obs_dim, obs_dim))
+    b_mat = rng.normal(size=(obs_dim, action_dim))
+
+    def sample(count: int):
+        s = rng.normal(size=(count, obs_dim)) * np.array([1.0, 2.0, 0.5, 3.0])[:obs_dim] + 1.0
+        a = rng.uniform(-1.0, 1.0, size=(count, action_dim))
+        return s.astype(np.float32), a.astype(np.float32), (s @ a_mat.T + a @ b_mat.T).astype(np.float32)
+
+    return sample(n), sample(1000)
+
+
+@pytest.mark.parametrize("batch_norm", [False, True])
+def test_predictive_model_fits_linear_system(batch_norm):
+    th.manual_seed(0)
+    (s, a, s_next), (s_val, a_val, s_next_val) = linear_system(0, 4000)
+    model = PredictiveModel(4, 2, [64, 64], batch_norm=batch_norm)
+    model.obs_normalizer.set_from_data(s)
+    model.delta_normalizer.set_from_data(s_next - s)
+    s_t, a_t, n_t = map(th.as_tensor, (s, a, s_next))
+    optimizer = th.optim.Adam(model.parameters(), lr=1e-3)
+    gen = th.Generator().manual_seed(0)
+    model.train()
+    for _ in range(1500):
+        idx = th.randint(len(s), (128,), generator=gen)
+        loss = model.loss(s_t[idx], a_t[idx], n_t[idx])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    model.eval()
+    with th.no_grad():
+        pred = model(th.as_tensor(s_val), th.as_tensor(a_val)).numpy()
+        val_loss = model.loss(th.as_tensor(s_val), th.as_tensor(a_val), th.as_tensor(s_next_val)).item()
+    delta_var = np.var(s_next_val - s_val, axis=0)
+    relative_error = np.mean((pred - s_next_val) ** 2, axis=0) / delta_var
+    assert relative_error.max() < 0.02, relative_error
+    assert val_loss < 0.02  # the loss is the MSE of the standardised deltas
+
+
+def test_predictive_model_forward_adds_unnormalised_delta():
+    th.manual_seed(0)
+    model = PredictiveModel(3, 1, [8])
+    model.obs_normalizer.set_from_data(np.random.default_rng(0).normal(size=(50, 3)))
+    model.delta_normalizer.mean.fill_(2.0)
+    model.delta_normalizer.var.fill_(9.0)
+    obs, act = th.randn(5, 3), th.rand(5, 1) * 2 - 1
+    with th.no_grad():
+        expected = obs + 3.0 * model.forward_normalized(obs, act) + 2.0
+        th.testing.assert_close(model(obs, act), expected, atol=1e-4, rtol=1e-4)
+        # The loss is zero exactly for the predicted next observation.
+        assert model.loss(obs, act, model(obs, act)).item() < 1e-8
+
+
+def test_reward_model_fits_known_reward():
+    th.manual_seed(0)
+    rng = np.random.default_rng(1)
+    s = rng.normal(size=(3000, 2)).astype(np.float32)
+    a = rng.uniform(-1, 1, size=(3000, 1)).astype(np.float32)
+    s_next = (s + 0.1 * a).astype(np.float32)
+    reward = (10.0 - s_next[:, 0] ** 2 - 0.5 * a[:, 0]).astype(np.float32)
+    model = RewardModel(2, 1, [64, 64])
+    model.obs_normalizer.set_from_data(s)
+    model.reward_normalizer.set_from_data(reward)
+    tensors = list(map(th.as_tensor, (s, a, s_next, reward)))
+    optimizer = th.optim.Adam(model.parameters(), lr=1e-3)
+    gen = th.Generator().manual_seed(0)
+    for _ in range(1500):
+        idx = th.randint(2500, (128,), generator=gen)
+        loss = model.loss(*(t[idx] for t in tensors))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with th.no_grad():
+        pred = model(*(t[2500:] for t in tensors[:3])).numpy()
+    assert pred.shape == (500,)
+    assert np.mean((pred - reward[2500:]) ** 2) < 0.05 * np.var(reward[2500:])
+
+
+def test_termination_model_learns_rare_terminal_region():
+    th.manual_seed(0)
+    rng = np.random.default_rng(2)
+    next_obs = rng.uniform(-1, 1, size=(4000, 2)).astype(np.float32)
+    terminated = (next_obs[:, 0] > 0.8).astype(np.float32)  # about 10 % of the states
+    model = TerminationModel(2, [32, 32])
+    model.obs_normalizer.set_from_data(next_obs)
+    n_pos = terminated.sum()
+    pos_weight = th.tensor((len(terminated) - n_pos) / n_pos)
+    x, y = th.as_tensor(next_obs), th.as_tensor(terminated)
+    optimizer = th.optim.Adam(model.parameters(), lr=3e-3)
+    gen = th.Generator().manual_seed(0)
+    for _ in range(800):
+        idx = th.randint(len(x), (256,), generator=gen)
+        loss = model.loss(x[idx], y[idx], pos_weight)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with th.no_grad():
+        p = model(th.tensor([[0.95, 0.0], [0.95, -0.5], [0.0, 0.0], [-0.9, 0.7], [0.5, 0.5]]))
+    assert th.all((p >= 0) & (p <= 1))
+    assert th.all(p[:2] > 0.8), p
+    assert th.all(p[2:] < 0.2), p
+
+
+def test_value_model_shape():
+    assert ValueModel(4, [8])(th.zeros(6, 4)).shape == (6,)
+
+
+# ------------------------------------------------------------------------------- buffer reading
+
+
+def make_buffer(size: int, n_envs: int = 1, **kwargs) -> ReplayBuffer:
+    return ReplayBuffer(
+        size,
+        spaces.Box(-np.inf, np.inf, (2,), np.float32),
+        spaces.Box(-1, 1, (1,), np.float32),
+        device="cpu",
+        n_envs=n_envs,
+        **kwargs,
+    )
+
+
+def add_chain(buffer: ReplayBuffer, steps: int, n_envs: int = 1, start: int = 0) -> None:
+    """Transitions ``s -> s + 1`` (obs ``[s, -s]``), reward ``s``, with a termination every 4 steps and a
+    time-limit truncation every 7."""
+    for k in range(start, start + steps):
+        s = np.array([[k + 100 * e, -(k + 100 * e)] for e in range(n_envs)], dtype=np.float32)
+        done = np.array([(k % 4 == 3) or (k % 7 == 6)] * n_envs)
+        infos = [{"TimeLimit.truncated": bool(k % 7 == 6 and k % 4 != 3)} for _ in range(n_envs)]
+        buffer.add(s, s + 1.0, np.full((n_envs, 1), 0.5 * (k % 3) - 0.5), s[:, 0].copy(), done, infos)
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_buffer_transitions_flattens_and_separates_truncation(n_envs):
+    buffer = make_buffer(40 * n_envs, n_envs=n_envs)  # SB3 splits buffer_size over the envs
+    add_chain(buffer, 30, n_envs=n_envs)
+    data = buffer_transitions(buffer)
+    n = 30 * n_envs
+    assert data["obs"].shape == (n, 2) and data["next_obs"].shape == (n, 2)
+    assert data["actions"].shape == (n, 1) and data["rewards"].shape == (n,) and data["terminated"].shape == (n,)
+    assert all(v.dtype == np.float32 for v in data.values())
+    np.testing.assert_array_equal(data["next_obs"] - data["obs"], np.ones((n, 2), dtype=np.float32))
+    np.testing.assert_array_equal(data["rewards"], data["obs"][:, 0])
+    k = data["obs"][:, 0] % 100
+    np.testing.assert_array_equal(data["terminated"], (k % 4 == 3).astype(np.float32))
+    np.testing.assert_array_equal(data["actions"][:, 0], 0.5 * (k % 3) - 0.5)
+
+
+def test_buffer_transitions_of_full_buffer_keeps_newest():
+    buffer = make_buffer(10)
+    add_chain(buffer, 25)
+    data = buffer_transitions(buffer)
+    assert sorted(data["obs"][:, 0].tolist()) == list(range(15, 25))
+
+
+def test_buffer_transitions_optimize_memory_usage_skips_invalid_transition():
+    # With one shared observation array, the slot at ``pos`` of a full buffer holds no valid transition
+    # (``buffer.sample()`` never draws it); every returned transition must be a true one, s' = s + 1.
+    buffer = make_buffer(10, optimize_memory_usage=True, handle_timeout_termination=False)
+    for k in range(23):
+        s = np.array([[k, -k]], dtype=np.float32)
+        buffer.add(s, s + 1.0, np.zeros((1, 1)), np.array([k], dtype=np.float32), np.array([False]), [{}])
+    data = buffer_transitions(buffer)
+    np.testing.assert_array_equal(data["next_obs"][:, 0] - data["obs"][:, 0], 1.0)
+    assert sorted(data["obs"][:, 0].tolist()) == list(range(14, 23))
+    np.testing.assert_array_equal(data["rewards"], data["obs"][:, 0])
+
+    # Not full yet: every stored transition is valid.
+    buffer = make_buffer(10, optimize_memory_usage=True, handle_timeout_termination=False)
+    for k in range(6):
+        s = np.array([[k, -k]], dtype=np.float32)
+        buffer.add(s, s + 1.0, np.zeros((1, 1)), np.array([k], dtype=np.float32), np.array([False]), [{}])
+    assert sorted(buffer_transitions(buffer)["obs"][:, 0].tolist()) == list(range(6))
+
+
+def test_buffer_transitions_normalises_like_buffer_sample():
+    venv = VecNormalize(DummyVecEnv([lambda: ToyEnv()]), norm_obs=True, norm_reward=True, gamma=0.9)
+    venv.obs_rms.mean = np.array([3.0, -1.0])
+    venv.obs_rms.var = np.array([4.0, 0.25])
+    venv.ret_rms.var = np.array(16.0)
+    buffer = make_buffer(20)
+    add_chain(buffer, 12)
+    data = buffer_transitions(buffer, venv)
+    raw = buffer_transitions(buffer)
+    np.testing.assert_allclose(data["obs"], venv.normalize_obs(raw["obs"]), rtol=1e-5)
+    np.testing.assert_allclose(data["next_obs"], venv.normalize_obs(raw["next_obs"]), rtol=1e-5)
+    np.testing.assert_allclose(data["obs"][:, 0], np.clip((raw["obs"][:, 0] - 3.0) / 2.0, -10, 10), rtol=1e-4)
+    # The rewards are those the value model is trained on (buffer.sample() normalises them too).
+    np.testing.assert_allclose(data["rewards"], np.clip(raw["rewards"] / 4.0, -10, 10), rtol=1e-4)
+    sample = buffer.sample(200, env=venv)
+    sampled_obs = sample.observations.numpy()
+    for obs_row, reward in zip(sampled_obs, sample.rewards.numpy().ravel(), strict=True):
+        match = np.flatnonzero(np.all(np.isclose(data["obs"], obs_row, rtol=1e-5), axis=1))
+        assert len(match) == 1
+        assert np.isclose(data["rewards"][match[0]], reward, rtol=1e-5)

@@ -1,0 +1,24 @@
+"""Long learning checks, deselected by default (run with ``pytest -m slow``)."""
+
+import gymnasium as gym
+import pytest
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+
+from sb3_dvpmc import DVPMC
+
+
+@pytest.mark.slow
+def test_dvpmc_solves_inverted_pendulum():
+    model = DVPMC(
+        "MlpPolicy",
+        "InvertedPendulum-v5",
+        seed=0,
+        population_size=128,
+        policy_kwargs={"reward_net_arch": [64, 64]},
+    )
+    model.learn(5000)
+    eval_env = Monitor(gym.make("InvertedPendulum-v5"))
+    eval_env.reset(seed=1)
+    mean_return, _ = evaluate_policy(model, eval_env, n_eval_episodes=5, deterministic=True)
+    assert mean_return >= 900.0

@@ -1,0 +1,170 @@
+"""The TD(0) value learner of DVPMC, driven through ``DVPMC.train()`` on hand-filled replay buffers."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.logger import Logger
+
+from sb3_dvpmc import DVPMC
+
+GAMMA = 0.8
+A, B, C = 0, 1, 2
+
+
+def one_hot(i: int) -> np.ndarray:
+    return np.eye(3, dtype=np.float32)[i]
+
+
+class ChainEnv(gym.Env):
+    """
+    A -> B -> C: reward 1 for A -> B, reward 2 for B -> C, which terminates; C loops on itself with
+    reward 1 until the time limit. Observations are one-hot, the action is ignored.
+
+    Closed form (termination targets 0, truncation bootstraps): V(C) = 1 / (1 - gamma),
+    V(B) = 2, V(A) = 1 + 2 gamma.
+    """
+
+    observation_space = spaces.Box(0.0, 1.0, (3,), np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self) -> None:
+        self.state = A
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state = A
+        return one_hot(A), {}
+
+    def step(self, action):
+        if self.state == A:
+            self.state = B
+            return one_hot(B), 1.0, False, False, {}
+        if self.state == B:
+            self.state = C
+            return one_hot(C), 2.0, True, False, {}
+        return one_hot(C), 1.0, False, False, {}
+
+
+TRANSITIONS = [
+    # (state, next state, reward, done, time-limit truncated)
+    (A, B, 1.0, False, False),
+    (B, C, 2.0, True, False),
+    (C, C, 1.0, True, True),
+]
+CLOSED_FORM = {A: 1.0 + 2.0 * GAMMA, B: 2.0, C: 1.0 / (1.0 - GAMMA)}
+
+
+def make_model(**kwargs) -> DVPMC:
+    settings = {
+        "gamma": GAMMA,
+        "learning_starts": 0,
+        "model_gradient_steps": 1,
+        "model_batch_size": 8,
+        "horizon": 1,
+        "population_size": 4,
+        "n_elites": 2,
+        "seed": 0,
+        "policy_kwargs": {
+            "dynamics_net_arch": [8],
+            "reward_net_arch": [8],
+            "termination_net_arch": [4],
+            "value_net_arch": [64, 64],
+        },
+    }
+    settings.update(kwargs)
+    model = DVPMC("MlpPolicy", ChainEnv(), **settings)
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
+
+
+def fill(model: DVPMC, transitions, copies: int) -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(copies):
+        for s, s_next, r, done, truncated in transitions:
+            model.replay_buffer.add(
+                one_hot(s)[None],
+                one_hot(s_next)[None],
+                rng.uniform(-1, 1, size=(1, 1)).astype(np.float32),
+                np.array([r], dtype=np.float32),
+                np.array([done]),
+                [{"TimeLimit.truncated": truncated}],
+            )
+
+
+def values(model: DVPMC) -> np.ndarray:
+    with th.no_grad():
+        return model.policy.value(th.as_tensor(np.eye(3, dtype=np.float32))).numpy()
+
+
+def test_value_learner_converges_to_closed_form_values_of_chain():
+    model = make_model(learning_rate=3e-3, tau=0.05)
+    fill(model, TRANSITIONS, copies=20)
+    model.train(gradient_steps=2000, batch_size=32)
+    v = values(model)
+    np.testing.assert_allclose(v, [CLOSED_FORM[A], CLOSED_FORM[B], CLOSED_FORM[C]], atol=0.25)
+    # Margins against the wrong semantics: truncation treated as termination gives V(C) = 1,
+    # termination ignored gives V(B) = 2 + gamma V(C) = 6.
+    assert v[C] > 3.0
+    assert v[B] < 4.0
+    assert model._n_updates == 2000
+    assert "train/value_loss" in model.logger.name_to_value
+
+
+def constant_value_model(model: DVPMC, v: float, v_target: float) -> None:
+    """Make V(s) = v and V_target(s) = v_target everywhere (zero last-layer weights)."""
+    with th.no_grad():
+        for net, bias in ((model.policy.value.net, v), (model.policy.value_target.net, v_target)):
+            net[-1].weight.zero_()
+            net[-1].bias.fill_(bias)
+
+
+@pytest.mark.parametrize(
+    "done, truncated, expected_target",
+    [
+        (True, False, 2.0),  # termination: r
+        (True, True, 2.0 + GAMMA * 10.0),  # time-limit truncation: r + gamma V_target(s')
+        (False, False, 2.0 + GAMMA * 10.0),  # ordinary step: r + gamma V_target(s')
+    ],
+)
+def test_td_target_bootstraps_on_truncation_but_not_on_termination(done, truncated, expected_target):
+    model = make_model(learning_rate=1e-3)
+    fill(model, [(A, B, 2.0, done, truncated)], copies=4)
+    constant_value_model(model, v=0.5, v_target=10.0)
+    model.train(gradient_steps=1, batch_size=8)
+    # One update: the logged loss is the squared TD error before the update.
+    assert model.logger.name_to_value["train/value_loss"] == pytest.approx((0.5 - expected_target) ** 2, rel=1e-5)
+
+
+def test_target_network_follows_with_polyak_tau():
+    model = make_model(learning_rate=1e-3, tau=0.25)
+    fill(model, TRANSITIONS, copies=2)
+    constant_value_model(model, v=0.0, v_target=0.0)
+    before = [p.clone() for p in model.policy.value_target.parameters()]
+    model.train(gradient_steps=1, batch_size=8)
+    after_online = list(model.policy.value.parameters())
+    for old, new, online in zip(before, model.policy.value_target.parameters(), after_online, strict=True):
+        th.testing.assert_close(new, 0.75 * old + 0.25 * online)
+    assert any(not th.equal(old, new) for old, new in zip(before, model.policy.value_target.parameters(), strict=True))
+
+
+def test_train_fits_models_when_due_only():
+    model = make_model(model_train_freq=100)
+    fill(model, TRANSITIONS, copies=4)
+    model.train(gradient_steps=1, batch_size=4)
+    assert model._n_model_fits == 1
+    assert model.policy.termination_seen  # the B -> C termination was seen (the truncation is not one)
+    model.train(gradient_steps=1, batch_size=4)
+    assert model._n_model_fits == 1  # no env step since the last fit
+    model.num_timesteps += 100
+    model.train(gradient_steps=1, batch_size=4)
+    assert model._n_model_fits == 2
+
+
+def test_truncations_alone_do_not_enable_termination_model():
+    model = make_model()
+    fill(model, [(A, B, 1.0, False, False), (C, C, 1.0, True, True)], copies=4)
+    model.train(gradient_steps=1, batch_size=4)
+    assert not model.policy.termination_seen
+    assert "model/termination_loss" not in model.logger.name_to_value
