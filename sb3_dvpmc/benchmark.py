@@ -280,8 +280,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             RunConfig(
                 algo, seed, args.env, args.budget, args.eval_freq, args.eval_episodes, out_dir, args.algo_kwargs.get(algo, {})
             )
+            for seed in range(args.seeds)  # seed-major, so every algorithm has results early
             for algo in args.algos
-            for seed in range(args.seeds)
             if (algo, seed) not in done
         ]
         with open(os.path.join(out_dir, "command.json"), "w") as f:

@@ -155,3 +155,9 @@ def test_save_refuses_inf_in_normaliser(tmp_path):
     with pytest.raises(ValueError, match="value_target"):
         model.save(tmp_path / "bad.zip")
     assert not (tmp_path / "bad.zip").exists()
+
+
+@pytest.mark.parametrize("planner_kwargs", [{"temperature": 1.0}, {"horizon": 5}])
+def test_unknown_or_duplicated_planner_kwargs_are_named(planner_kwargs):
+    with pytest.raises(ValueError, match="planner_kwargs.*unknown keys"):
+        DVPMC("MlpPolicy", "Pendulum-v1", planner_kwargs=planner_kwargs)

@@ -357,3 +357,22 @@ def test_tensorboard_log(tmp_path):
     model.learn(100, log_interval=1)
     events = list(tmp_path.glob("DVPMC_1/events.out.tfevents.*"))
     assert len(events) == 1 and events[0].stat().st_size > 0
+
+
+def test_progress_bar_and_cpu_device():
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", **tiny_kwargs())
+    model.learn(120, progress_bar=True)
+    assert model.num_timesteps == 120
+    assert all(p.device.type == "cpu" for p in model.policy.parameters())
+
+
+@pytest.mark.skipif(not th.cuda.is_available(), reason="no CUDA device on this machine")
+def test_cuda_device_plans_on_gpu(tmp_path):
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, device="cuda", **tiny_kwargs())
+    model.learn(120)
+    assert all(p.device.type == "cuda" for p in model.policy.parameters())
+    obs = sample_observations(gym.make("Pendulum-v1"), 3)
+    model.save(tmp_path / "cuda_model.zip")
+    loaded = DVPMC.load(tmp_path / "cuda_model.zip", device="cuda")
+    before = model.predict(obs, deterministic=True)[0]
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], before, atol=1e-5)

@@ -14,10 +14,9 @@ def test_dvpmc_solves_inverted_pendulum():
         "MlpPolicy",
         "InvertedPendulum-v5",
         seed=0,
-        population_size=128,
-        policy_kwargs={"reward_net_arch": [64, 64]},
     )
-    model.learn(5000)
+    # The benchmark target: the threshold within 3,000 env steps (defaults, fixed seed).
+    model.learn(3000)
     eval_env = Monitor(gym.make("InvertedPendulum-v5"))
     eval_env.reset(seed=1)
     mean_return, _ = evaluate_policy(model, eval_env, n_eval_episodes=5, deterministic=True)

@@ -1,5 +1,6 @@
 """DVPMC: Deep Value-and-Predictive-Model Control as an SB3 off-policy algorithm."""
 
+import inspect
 import io
 import pathlib
 import time
@@ -141,6 +142,7 @@ class DVPMC(OffPolicyAlgorithm):
             validation_fraction=validation_fraction,
             gamma=gamma,
             tau=tau,
+            planner_kwargs=dict(planner_kwargs or {}),
         )
         # Unsupported spaces fail with DVPMC's message, before SB3's own checks (e.g. its advice to use
         # a MultiInputPolicy for Dict observations, which DVPMC does not have).
@@ -218,6 +220,11 @@ class DVPMC(OffPolicyAlgorithm):
                 raise bad(name, "it must be an integer >= 1")
         if not is_int(params["n_elites"]) or not 1 <= params["n_elites"] <= params["population_size"]:
             raise bad("n_elites", f"it must be an integer between 1 and population_size={params['population_size']}")
+        accepted = set(inspect.signature(PLANNERS[params["planner"]]).parameters) - {"action_dim"}
+        accepted -= {"horizon", "population_size", "n_elites", "n_iterations"}  # DVPMC's own arguments
+        unknown = set(params["planner_kwargs"]) - accepted
+        if unknown:
+            raise bad("planner_kwargs", f"unknown keys {sorted(unknown)}; {params['planner']!r} accepts {sorted(accepted)}")
         freq = params["model_train_freq"]
         if not (freq == "episode" or (is_int(freq) and freq >= 1)):
             raise bad("model_train_freq", "it must be an integer >= 1 (env steps) or 'episode'")
