@@ -9,6 +9,7 @@ from sb3_dvpmc import DVPMC
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)  # minutes of planning on a busy 2-core machine
 def test_dvpmc_solves_inverted_pendulum():
     model = DVPMC(
         "MlpPolicy",
