@@ -3,14 +3,16 @@
 Example::
 
     python -m sb3_dvpmc.benchmark --env InvertedPendulum-v5 --algos dvpmc sac td3 --seeds 5 \
-        --budget 10000 --threshold 1000 --out benchmarks/InvertedPendulum-v5
+        --budget 6000 --threshold 1000 --out benchmarks/InvertedPendulum-v5
 
-Every run (algo, seed) is a separate process with one torch thread. Every ``--eval-freq`` env steps
-the agent is evaluated on ``--eval-episodes`` deterministic episodes, run side by side in a VecEnv
-(one episode per env). Each evaluation is appended to ``<out>/runs/<algo>_seed<k>.csv`` as soon as it
-is done, so an interrupted benchmark resumes with the runs it has not finished. Training wall-clock
-excludes evaluation time. The summary (``summary.csv``, ``summary.md``) and the learning-curve plot
-(``learning_curve.png``) are rebuilt from all run files.
+Every run (algo, seed) is a separate process with one torch thread; several benchmark commands may
+share one output folder (each run is claimed by one process), so workers can be added while it runs.
+Every ``--eval-freq`` env steps the agent is evaluated on ``--eval-episodes`` deterministic episodes,
+run side by side in a VecEnv (one episode per env). Each evaluation is appended to
+``<out>/runs/<algo>_seed<k>.csv.partial`` as soon as it is done; the file loses its ``.partial``
+suffix when the run is complete, so an interrupted benchmark resumes with the runs it has not
+finished. Training wall-clock excludes evaluation time. The summary (``summary.csv``,
+``summary.md``) and the learning-curve plot (``learning_curve.png``) are rebuilt from all run files.
 """
 
 import argparse
@@ -93,6 +95,8 @@ def run_one(cfg: RunConfig) -> str:
     os.makedirs(runs_dir, exist_ok=True)
     path = os.path.join(runs_dir, f"{cfg.algo}_seed{cfg.seed}.csv")
     tmp_path = path + ".partial"
+    if os.path.exists(path) or not _claim(path + ".claim"):
+        return path  # finished already, or being run by another benchmark process on the same folder
     model = make_algo(cfg.algo, cfg.env_id, cfg.seed, cfg.algo_kwargs)
     eval_env = make_vec_env(cfg.env_id, n_envs=cfg.eval_episodes, seed=10_000 + cfg.seed)
 
@@ -135,7 +139,28 @@ def run_one(cfg: RunConfig) -> str:
     with open(os.path.join(runs_dir, f"{cfg.algo}_seed{cfg.seed}.json"), "w") as f:
         json.dump({"act_ms_batch1": latency[1], "act_ms_batch8": latency[8]}, f)
     os.replace(tmp_path, path)  # a run file exists only once the run is complete
+    os.remove(path + ".claim")
     return path
+
+
+def _claim(claim_path: str) -> bool:
+    """Atomically claim a run, so several benchmark processes can share one output folder."""
+    for _ in range(2):
+        try:
+            fd = os.open(claim_path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            with open(claim_path) as f:
+                owner = f.read().strip()
+            try:
+                os.kill(int(owner), 0)
+                return False  # its owner is alive
+            except (ValueError, ProcessLookupError):
+                os.remove(claim_path)  # stale claim of a process that died: take the run over
+                continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return True
+    return False
 
 
 def read_runs(out_dir: str) -> dict[tuple[str, int], list[dict[str, float]]]:
