@@ -1,0 +1,53 @@
+"""The benchmark script: its summary statistics and one tiny end-to-end run."""
+
+import csv
+import math
+
+import pytest
+
+from sb3_dvpmc import benchmark
+
+
+def rows(returns: list[float], step: int = 500) -> list[dict[str, float]]:
+    return [
+        {"timesteps": float(step * (i + 1)), "mean_return": r, "train_wall_s": 10.0 * (i + 1)} for i, r in enumerate(returns)
+    ]
+
+
+def test_steps_to_threshold_is_the_first_evaluation_at_or_above_it():
+    summary = benchmark.summarize_run(rows([10.0, 999.0, 1000.0, 20.0, 1000.0]), threshold=1000.0)
+    assert summary["steps_to_threshold"] == 1500.0
+    assert summary["train_wall_to_threshold_s"] == 30.0
+    assert summary["final_return"] == 1000.0
+
+
+def test_never_reaching_the_threshold_is_infinitely_late():
+    summary = benchmark.summarize_run(rows([10.0, 20.0]), threshold=1000.0)
+    assert math.isinf(summary["steps_to_threshold"]) and math.isinf(summary["train_wall_to_threshold_s"])
+
+
+def test_median_counts_unreached_seeds():
+    assert benchmark._median_range([1000.0, 1500.0, float("inf")]) == "1500 [1000-1500]"
+    assert benchmark._median_range([1000.0, float("inf"), float("inf")]).startswith("not reached")
+
+
+def test_tiny_benchmark_writes_csv_table_and_plot(tmp_path):
+    out = tmp_path / "bench"
+    argv = ["--env", "Pendulum-v1", "--algos", "dvpmc", "td3", "--seeds", "1", "--budget", "200"]
+    argv += ["--eval-freq", "100", "--eval-episodes", "2", "--threshold", "-2000", "--workers", "1", "--out", str(out)]
+    benchmark.main(argv)
+    for algo in ("dvpmc", "td3"):
+        with open(out / "runs" / f"{algo}_seed0.csv") as f:
+            written = list(csv.DictReader(f))
+        assert [int(r["timesteps"]) for r in written] == [100, 200]
+    with open(out / "summary.csv") as f:
+        summary = {r["algo"]: r for r in csv.DictReader(f)}
+    assert set(summary) == {"dvpmc", "td3"}
+    assert float(summary["dvpmc"]["act_ms_batch8"]) > 0
+    assert (out / "learning_curve.png").stat().st_size > 0
+    assert "| dvpmc | 1 |" in (out / "summary.md").read_text()
+
+
+def test_bad_arguments_are_refused(tmp_path):
+    with pytest.raises(SystemExit):
+        benchmark.main(["--env", "Pendulum-v1", "--algos", "ppo", "--out", str(tmp_path)])
