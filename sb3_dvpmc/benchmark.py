@@ -82,6 +82,25 @@ def action_latency_ms(model: Any, env_id: str, n_envs: int, n_calls: int = 50) -
     return 1000.0 * (time.perf_counter() - start) / n_calls
 
 
+def measure_latency(env_id: str, algos: Sequence[str], out_dir: str, warmup_steps: int = 1000) -> str:
+    """
+    Milliseconds per action of each algorithm at 1 and 8 envs, after ``warmup_steps`` of training
+    (so DVPMC plans with fitted models), with one torch thread. Meant for an otherwise idle machine.
+    """
+    import torch as th
+
+    th.set_num_threads(1)
+    lines = ["| algo | ms/action, 1 env | ms/action, 8 envs |", "|---|---|---|"]
+    for algo in algos:
+        model = make_algo(algo, env_id, 0, {})
+        model.learn(warmup_steps)
+        lines.append(f"| {algo} | {action_latency_ms(model, env_id, 1):.2f} | {action_latency_ms(model, env_id, 8):.2f} |")
+    table = "\n".join(lines)
+    with open(os.path.join(out_dir, "latency.md"), "w") as f:
+        f.write(table + "\n")
+    return table
+
+
 def run_one(cfg: RunConfig) -> str:
     """Train one (algo, seed), evaluating periodically; returns the path of its run CSV."""
     import torch as th
@@ -265,7 +284,7 @@ def plot(out_dir: str, env_id: str, threshold: float | None, algos: Sequence[str
         ax.axhline(threshold, color="gray", linestyle="--", linewidth=1, label=f"threshold {threshold:g}")
     ax.set_xlabel("environment steps")
     ax.set_ylabel("mean evaluation return (deterministic)")
-    ax.set_title(env_id)
+    ax.set_title(f"{env_id}: median over seeds, band from min to max")
     ax.legend(loc="best")
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -290,6 +309,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--algo-kwargs", type=json.loads, default={}, help='JSON per algo, e.g. \'{"dvpmc": {"horizon": 15}}\''
     )
     parser.add_argument("--summarize-only", action="store_true", help="rebuild table and plot from existing runs")
+    parser.add_argument("--latency-only", action="store_true", help="only time actions at 1 and 8 envs (idle machine)")
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.budget < 1 or args.eval_freq < 1 or args.eval_episodes < 1:
         parser.error("--seeds, --budget, --eval-freq and --eval-episodes must be >= 1")
@@ -299,6 +319,9 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     out_dir = args.out or os.path.join("benchmarks", args.env)
     os.makedirs(out_dir, exist_ok=True)
+    if args.latency_only:
+        print(measure_latency(args.env, args.algos, out_dir))
+        return
     if not args.summarize_only:
         done = read_runs(out_dir)
         configs = [
