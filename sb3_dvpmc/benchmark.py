@@ -90,7 +90,7 @@ def measure_latency(env_id: str, algos: Sequence[str], out_dir: str, warmup_step
     import torch as th
 
     th.set_num_threads(1)
-    lines = ["| algo | ms/action, 1 env | ms/action, 8 envs |", "|---|---|---|"]
+    lines = ["| algo | ms per predict call, 1 env | ms per predict call, 8 envs |", "|---|---|---|"]
     for algo in algos:
         model = make_algo(algo, env_id, 0, {})
         model.learn(warmup_steps)
@@ -242,7 +242,7 @@ def summarize(out_dir: str, threshold: float | None, algos: Sequence[str]) -> st
 
     lines = [
         "| algo | seeds | reached | steps to threshold, median [range] | train wall-clock to threshold (s) "
-        "| final return, median [range] | train wall-clock (s) | ms/action, 1 env | ms/action, 8 envs |",
+        "| final return, median [range] | train wall-clock (s) | ms per predict call, 1 env | ms per predict call, 8 envs |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     ordered = [a for a in algos if any(r["algo"] == a for r in rows)] + sorted({r["algo"] for r in rows} - set(algos))
