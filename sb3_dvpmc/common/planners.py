@@ -9,6 +9,7 @@ Actions live in the normalised action space ``[-1, 1]`` that SB3 uses for contin
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
+from numbers import Integral
 from typing import Any
 
 import torch as th
@@ -16,6 +17,15 @@ import torch as th
 #: ``score_fn(obs, actions) -> scores`` with ``obs`` of shape ``(n_envs, obs_dim)``,
 #: ``actions`` of shape ``(n_envs, population, horizon, action_dim)`` and scores ``(n_envs, population)``.
 ScoreFn = Callable[[th.Tensor, th.Tensor], th.Tensor]
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, Integral) and not isinstance(value, bool)
+
+
+def _bad(name: str, value: Any, requirement: str) -> ValueError:
+    # "name=value: requirement", so that callers can prefix their own context.
+    return ValueError(f"{name}={value!r}: {requirement}")
 
 
 class BasePlanner(ABC):
@@ -31,10 +41,10 @@ class BasePlanner(ABC):
     """
 
     def __init__(self, action_dim: int, horizon: int) -> None:
-        if not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got horizon={horizon!r}")
+        if not _is_int(horizon) or horizon < 1:
+            raise _bad("horizon", horizon, "it must be an integer >= 1")
         self.action_dim = action_dim
-        self.horizon = horizon
+        self.horizon = int(horizon)
         self._warm_start: dict[int, th.Tensor] = {}
 
     @abstractmethod
@@ -115,23 +125,21 @@ class CEMPlanner(BasePlanner):
         min_std: float = 0.05,
     ) -> None:
         super().__init__(action_dim, horizon)
-        if not isinstance(population_size, int) or population_size < 1:
-            raise ValueError(f"population_size must be an integer >= 1, got population_size={population_size!r}")
-        if not isinstance(n_elites, int) or not 1 <= n_elites <= population_size:
-            raise ValueError(
-                f"n_elites must be an integer between 1 and population_size={population_size}, got n_elites={n_elites!r}"
-            )
-        if not isinstance(n_iterations, int) or n_iterations < 1:
-            raise ValueError(f"n_iterations must be an integer >= 1, got n_iterations={n_iterations!r}")
+        if not _is_int(population_size) or population_size < 1:
+            raise _bad("population_size", population_size, "it must be an integer >= 1")
+        if not _is_int(n_elites) or not 1 <= n_elites <= population_size:
+            raise _bad("n_elites", n_elites, f"it must be an integer between 1 and population_size={population_size}")
+        if not _is_int(n_iterations) or n_iterations < 1:
+            raise _bad("n_iterations", n_iterations, "it must be an integer >= 1")
         if not 0.0 <= smoothing < 1.0:
-            raise ValueError(f"smoothing must be in [0, 1), got smoothing={smoothing!r}")
+            raise _bad("smoothing", smoothing, "it must be in [0, 1)")
         if not init_std > 0.0:
-            raise ValueError(f"init_std must be > 0, got init_std={init_std!r}")
+            raise _bad("init_std", init_std, "it must be > 0")
         if not 0.0 <= min_std <= init_std:
-            raise ValueError(f"min_std must be in [0, init_std], got min_std={min_std!r}")
-        self.population_size = population_size
-        self.n_elites = n_elites
-        self.n_iterations = n_iterations
+            raise _bad("min_std", min_std, f"it must be in [0, init_std={init_std}]")
+        self.population_size = int(population_size)
+        self.n_elites = int(n_elites)
+        self.n_iterations = int(n_iterations)
         self.smoothing = smoothing
         self.init_std = init_std
         self.min_std = min_std

@@ -23,7 +23,7 @@ from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 from torch.nn import functional as F
 
 from sb3_dvpmc.common.buffer_utils import buffer_transitions
-from sb3_dvpmc.common.planners import PLANNERS
+from sb3_dvpmc.common.planners import PLANNERS, make_planner
 from sb3_dvpmc.common.scoring import OBJECTIVES, TransitionFn
 from sb3_dvpmc.dvpmc.policies import DVPMCPolicy, MlpPolicy
 
@@ -171,7 +171,7 @@ class DVPMC(OffPolicyAlgorithm):
             device=device,
             seed=seed,
             sde_support=False,
-            supported_action_spaces=None,  # checked below, with a ValueError that says what is supported
+            supported_action_spaces=None,  # checked above, with a ValueError that says what is supported
             support_multi_env=True,
         )
         self.planner = planner
@@ -197,9 +197,6 @@ class DVPMC(OffPolicyAlgorithm):
         self._planning_time = 0.0
         self._planning_calls = 0
 
-        if self.env is not None:
-            self._check_spaces(self.observation_space, self.action_space, self.replay_buffer_class)
-
         if _init_setup_model:
             self._setup_model()
 
@@ -215,16 +212,19 @@ class DVPMC(OffPolicyAlgorithm):
             raise bad("planner", f"supported planners are {sorted(PLANNERS)}")
         if params["objective"] not in OBJECTIVES:
             raise bad("objective", f"supported objectives are {list(OBJECTIVES)}")
-        for name in ("horizon", "population_size", "n_iterations", "model_gradient_steps", "model_batch_size"):
+        for name in ("model_gradient_steps", "model_batch_size"):
             if not is_int(params[name]) or params[name] < 1:
                 raise bad(name, "it must be an integer >= 1")
-        if not is_int(params["n_elites"]) or not 1 <= params["n_elites"] <= params["population_size"]:
-            raise bad("n_elites", f"it must be an integer between 1 and population_size={params['population_size']}")
-        accepted = set(inspect.signature(PLANNERS[params["planner"]]).parameters) - {"action_dim"}
-        accepted -= {"horizon", "population_size", "n_elites", "n_iterations"}  # DVPMC's own arguments
+        planner_args = {name: params[name] for name in ("horizon", "population_size", "n_elites", "n_iterations")}
+        accepted = set(inspect.signature(PLANNERS[params["planner"]]).parameters) - {"action_dim"} - set(planner_args)
         unknown = set(params["planner_kwargs"]) - accepted
         if unknown:
             raise bad("planner_kwargs", f"unknown keys {sorted(unknown)}; {params['planner']!r} accepts {sorted(accepted)}")
+        # The planner validates its own settings; building a throwaway one keeps a single set of rules.
+        try:
+            make_planner(params["planner"], 1, **planner_args, **params["planner_kwargs"])
+        except ValueError as error:
+            raise ValueError(f"Invalid DVPMC hyperparameter {error}") from error
         freq = params["model_train_freq"]
         if not (freq == "episode" or (is_int(freq) and freq >= 1)):
             raise bad("model_train_freq", "it must be an integer >= 1 (env steps) or 'episode'")
