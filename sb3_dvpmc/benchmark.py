@@ -56,16 +56,72 @@ class RunConfig:
     algo_kwargs: dict[str, Any]
 
 
-def make_algo(algo: str, env_id: str, seed: int, algo_kwargs: dict[str, Any]) -> Any:
-    """Build an algorithm with its defaults (SB3 defaults for SAC and TD3) plus ``algo_kwargs``."""
+# RL Zoo's MuJoCo hyperparameters of the base learners (rl_zoo3/hyperparams/trpo.yml and ppo.yml):
+# normalised observations and rewards, and for TRPO 2 envs, n_steps 1024, batch 128, 20 critic updates.
+ZOO_TRPO_MUJOCO: dict[str, Any] = dict(
+    n_steps=1024,
+    batch_size=128,
+    gamma=0.99,
+    gae_lambda=0.95,
+    sub_sampling_factor=1,
+    cg_max_steps=25,
+    cg_damping=0.1,
+    n_critic_updates=20,
+    learning_rate=1e-3,
+)
+ZOO_TRPO_ENV: dict[str, dict[str, Any]] = {"HalfCheetah-v5": dict(target_kl=0.04), "Swimmer-v5": dict(gamma=0.9999)}
+ZOO_PPO_ENV: dict[str, dict[str, Any]] = {
+    "Swimmer-v5": dict(gamma=0.9999, n_steps=1024, batch_size=256, learning_rate=6e-4, gae_lambda=0.98)
+}
+N_ENVS = {"mpcmfrl": 2, "mpcmfrl_ppo": 1}
+NORMALIZED = ("mpcmfrl", "mpcmfrl_ppo")
+
+#: Rows evaluated on each run: (row name, acting settings applied before the evaluation, deterministic).
+#: The MPCMFRL ablations only change how the trained agent acts (Sec. 4.5-4.7), so one training run
+#: gives MPC-MFRL, MF(S), MF(D), Z = U and greedy selection side by side.
+VARIANTS: dict[str, list[tuple[str, dict[str, Any], bool]]] = {
+    "mpcmfrl": [
+        ("mpcmfrl", dict(lookahead=True), True),
+        ("mf_d", dict(lookahead=False), True),
+        ("mf_s", dict(lookahead=False), False),
+        ("mpcmfrl_uniform", dict(lookahead=True, sampler="uniform"), True),
+        ("mpcmfrl_greedy", dict(lookahead=True, selection="greedy"), True),
+    ],
+    "mpcmfrl_ppo": [("mpcmfrl_ppo", dict(lookahead=True), True), ("ppo_d", dict(lookahead=False), True)],
+}
+ALGOS = ("dvpmc", "sac", "td3", "mpcmfrl", "mpcmfrl_ppo")
+
+
+def make_algo(algo: str, env_id: str | Any, seed: int, algo_kwargs: dict[str, Any]) -> Any:
+    """
+    Build an algorithm with its defaults (SB3 defaults for SAC and TD3, RL Zoo's MuJoCo settings
+    for the base learners of MPCMFRL) plus ``algo_kwargs``.
+    """
     from stable_baselines3 import SAC, TD3
 
-    from sb3_dvpmc import DVPMC
+    from sb3_dvpmc import DVPMC, MPCMFRL
 
+    if algo not in ALGOS:
+        raise ValueError(f"Unknown algo={algo!r}; supported: {sorted(ALGOS)}")
+    if algo == "mpcmfrl":
+        kwargs = {**ZOO_TRPO_MUJOCO, **ZOO_TRPO_ENV.get(str(env_id), {}), **algo_kwargs}
+        return MPCMFRL("MlpPolicy", env_id, base_algo="trpo", seed=seed, verbose=0, **kwargs)
+    if algo == "mpcmfrl_ppo":
+        kwargs = {**ZOO_PPO_ENV.get(str(env_id), {}), **algo_kwargs}
+        return MPCMFRL("MlpPolicy", env_id, base_algo="ppo", seed=seed, verbose=0, **kwargs)
     classes = {"dvpmc": DVPMC, "sac": SAC, "td3": TD3}
-    if algo not in classes:
-        raise ValueError(f"Unknown algo={algo!r}; supported: {sorted(classes)}")
     return classes[algo]("MlpPolicy", env_id, seed=seed, verbose=0, **algo_kwargs)
+
+
+def make_train_env(algo: str, env_id: str, seed: int) -> Any:
+    """The training env: the env id itself, or RL Zoo's VecNormalize setup for the MPCMFRL learners."""
+    if algo not in NORMALIZED:
+        return env_id
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    gamma = {**ZOO_TRPO_ENV, **ZOO_PPO_ENV}.get(env_id, {}).get("gamma", 0.99)
+    return VecNormalize(make_vec_env(env_id, n_envs=N_ENVS[algo], seed=seed), gamma=gamma)
 
 
 def action_latency_ms(model: Any, env_id: str, n_envs: int, n_calls: int = 50) -> float:
@@ -102,22 +158,27 @@ def measure_latency(env_id: str, algos: Sequence[str], out_dir: str, warmup_step
 
 
 def run_one(cfg: RunConfig) -> str:
-    """Train one (algo, seed), evaluating periodically; returns the path of its run CSV."""
+    """Train one (algo, seed), evaluating periodically; returns the path of its (first) run CSV."""
     import torch as th
 
     th.set_num_threads(1)
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import VecNormalize, sync_envs_normalization
 
     runs_dir = os.path.join(cfg.out_dir, "runs")
     os.makedirs(runs_dir, exist_ok=True)
-    path = os.path.join(runs_dir, f"{cfg.algo}_seed{cfg.seed}.csv")
-    tmp_path = path + ".partial"
+    variants = VARIANTS.get(cfg.algo, [(cfg.algo, {}, True)])
+    paths = {name: os.path.join(runs_dir, f"{name}_seed{cfg.seed}.csv") for name, _, _ in variants}
+    path = paths[variants[0][0]]
     if os.path.exists(path) or not _claim(path + ".claim"):
         return path  # finished already, or being run by another benchmark process on the same folder
-    model = make_algo(cfg.algo, cfg.env_id, cfg.seed, cfg.algo_kwargs)
-    eval_env = make_vec_env(cfg.env_id, n_envs=cfg.eval_episodes, seed=10_000 + cfg.seed)
+    model = make_algo(cfg.algo, make_train_env(cfg.algo, cfg.env_id, cfg.seed), cfg.seed, cfg.algo_kwargs)
+    eval_env: Any = make_vec_env(cfg.env_id, n_envs=cfg.eval_episodes, seed=10_000 + cfg.seed)
+    if model.get_vec_normalize_env() is not None:
+        # Evaluated on true returns, with the training env's observation statistics.
+        eval_env = VecNormalize(eval_env, training=False, norm_reward=False)
 
     class PeriodicEval(BaseCallback):
         def __init__(self) -> None:
@@ -129,35 +190,49 @@ def run_one(cfg: RunConfig) -> str:
         def _on_step(self) -> bool:
             if self.num_timesteps >= self.next_eval:
                 self.next_eval += cfg.eval_freq
-                t0 = time.perf_counter()
-                returns, _ = evaluate_policy(
-                    self.model, eval_env, n_eval_episodes=cfg.eval_episodes, deterministic=True, return_episode_rewards=True
-                )
-                eval_wall = time.perf_counter() - t0
-                self.eval_time += eval_wall
-                row = {
-                    "algo": cfg.algo,
-                    "seed": cfg.seed,
-                    "timesteps": self.num_timesteps,
-                    "mean_return": float(np.mean(returns)),
-                    "std_return": float(np.std(returns)),
-                    "train_wall_s": time.perf_counter() - self.start - self.eval_time,
-                    "eval_wall_s": eval_wall,
-                }
-                with open(tmp_path, "a", newline="") as f:
-                    writer = csv.DictWriter(f, fieldnames=RUN_FIELDS)
-                    if f.tell() == 0:
-                        writer.writeheader()
-                    writer.writerow(row)
+                if isinstance(eval_env, VecNormalize):
+                    sync_envs_normalization(self.training_env, eval_env)
+                for name, settings, deterministic in variants:
+                    saved = {key: getattr(self.model, key) for key in settings}
+                    for key, value in settings.items():
+                        setattr(self.model, key, value)
+                    t0 = time.perf_counter()
+                    returns, _ = evaluate_policy(
+                        self.model,
+                        eval_env,
+                        n_eval_episodes=cfg.eval_episodes,
+                        deterministic=deterministic,
+                        return_episode_rewards=True,
+                    )
+                    eval_wall = time.perf_counter() - t0
+                    for key, value in saved.items():
+                        setattr(self.model, key, value)
+                    self.eval_time += eval_wall
+                    row = {
+                        "algo": name,
+                        "seed": cfg.seed,
+                        "timesteps": self.num_timesteps,
+                        "mean_return": float(np.mean(returns)),
+                        "std_return": float(np.std(returns)),
+                        "train_wall_s": time.perf_counter() - self.start - self.eval_time,
+                        "eval_wall_s": eval_wall,
+                    }
+                    with open(paths[name] + ".partial", "a", newline="") as f:
+                        writer = csv.DictWriter(f, fieldnames=RUN_FIELDS)
+                        if f.tell() == 0:
+                            writer.writeheader()
+                        writer.writerow(row)
             return True
 
-    if os.path.exists(tmp_path):
-        os.remove(tmp_path)
+    for name_path in paths.values():
+        if os.path.exists(name_path + ".partial"):
+            os.remove(name_path + ".partial")
     model.learn(cfg.budget, callback=PeriodicEval())
     latency = {n: action_latency_ms(model, cfg.env_id, n) for n in (1, 8)}
-    with open(os.path.join(runs_dir, f"{cfg.algo}_seed{cfg.seed}.json"), "w") as f:
+    with open(os.path.join(runs_dir, f"{variants[0][0]}_seed{cfg.seed}.json"), "w") as f:
         json.dump({"act_ms_batch1": latency[1], "act_ms_batch8": latency[8]}, f)
-    os.replace(tmp_path, path)  # a run file exists only once the run is complete
+    for name_path in paths.values():
+        os.replace(name_path + ".partial", name_path)  # a run file exists only once the run is complete
     os.remove(path + ".claim")
     return path
 
@@ -297,7 +372,7 @@ def plot(out_dir: str, env_id: str, threshold: float | None, algos: Sequence[str
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", required=True, help="Gymnasium env id, e.g. InvertedPendulum-v5")
-    parser.add_argument("--algos", nargs="+", default=["dvpmc", "sac", "td3"], help="dvpmc, sac, td3")
+    parser.add_argument("--algos", nargs="+", default=["dvpmc", "sac", "td3"], help=", ".join(ALGOS))
     parser.add_argument("--seeds", type=int, default=5, help="number of seeds, 0..n-1")
     parser.add_argument("--budget", type=int, default=10_000, help="env steps per run (same for all algos)")
     parser.add_argument("--eval-freq", type=int, default=500)
@@ -313,9 +388,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.budget < 1 or args.eval_freq < 1 or args.eval_episodes < 1:
         parser.error("--seeds, --budget, --eval-freq and --eval-episodes must be >= 1")
-    unknown = set(args.algos) - {"dvpmc", "sac", "td3"}
+    unknown = set(args.algos) - set(ALGOS)
     if unknown:
-        parser.error(f"unknown algos {sorted(unknown)}; supported: dvpmc, sac, td3")
+        parser.error(f"unknown algos {sorted(unknown)}; supported: {', '.join(ALGOS)}")
 
     out_dir = args.out or os.path.join("benchmarks", args.env)
     os.makedirs(out_dir, exist_ok=True)
