@@ -54,6 +54,7 @@ class RunConfig:
     eval_episodes: int
     out_dir: str
     algo_kwargs: dict[str, Any]
+    save_models: bool = False
 
 
 # RL Zoo's MuJoCo hyperparameters of the base learners (rl_zoo3/hyperparams/trpo.yml and ppo.yml):
@@ -192,6 +193,13 @@ def run_one(cfg: RunConfig) -> str:
                 self.next_eval += cfg.eval_freq
                 if isinstance(eval_env, VecNormalize):
                     sync_envs_normalization(self.training_env, eval_env)
+                if cfg.save_models:
+                    # Checkpoints let other acting settings be evaluated on the same agents later.
+                    stem = os.path.join(runs_dir, f"{cfg.algo}_seed{cfg.seed}_{self.num_timesteps}")
+                    self.model.save(stem + ".zip")
+                    vec_normalize = self.model.get_vec_normalize_env()
+                    if vec_normalize is not None:
+                        vec_normalize.save(stem + "_vecnormalize.pkl")
                 for name, settings, deterministic in variants:
                     saved = {key: getattr(self.model, key) for key in settings}
                     for key, value in settings.items():
@@ -291,6 +299,7 @@ def summarize_run(rows: list[dict[str, float]], threshold: float | None) -> dict
 
 def _median_range(values: Sequence[float], fmt: str = "{:.0f}") -> str:
     finite = [v for v in values if np.isfinite(v)]
+    values = [v for v in values if not np.isnan(v)]  # NaN: not measured (e.g. latency of an ablation row)
     if not values:
         return "-"
     med = statistics.median(values)  # inf counts as 'not reached' and can be the median
@@ -299,32 +308,52 @@ def _median_range(values: Sequence[float], fmt: str = "{:.0f}") -> str:
     return f"{med_s} [{rng}]"
 
 
-def summarize(out_dir: str, threshold: float | None, algos: Sequence[str]) -> str:
-    """Write ``summary.csv`` and ``summary.md`` and return the markdown table."""
+def return_at(rows: list[dict[str, float]], step: int) -> float:
+    """Mean evaluation return of the last evaluation at or before ``step`` (NaN if none)."""
+    before = [row["mean_return"] for row in rows if row["timesteps"] <= step]
+    return before[-1] if before else float("nan")
+
+
+def summarize(out_dir: str, threshold: float | None, algos: Sequence[str], checkpoints: Sequence[int] = ()) -> str:
+    """
+    Write ``summary.csv`` and ``summary.md`` and return the markdown table.
+
+    :param checkpoints: Env steps at which the table also reports the median return over seeds
+        (and its ratio to the median of ``mf_d``, the deterministic base policy, where present).
+    """
     runs = read_runs(out_dir)
     rows = []
     for (algo, seed), run in sorted(runs.items()):
         summary: dict[str, Any] = {"algo": algo, "seed": seed, **summarize_run(run, threshold)}
+        for step in checkpoints:
+            summary[f"return_at_{step}"] = return_at(run, step)
         latency_path = os.path.join(out_dir, "runs", f"{algo}_seed{seed}.json")
         if os.path.exists(latency_path):
             with open(latency_path) as f:
                 summary.update(json.load(f))
         rows.append(summary)
     with open(os.path.join(out_dir, "summary.csv"), "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=SUMMARY_FIELDS, extrasaction="ignore")
+        fields = SUMMARY_FIELDS + [f"return_at_{step}" for step in checkpoints]
+        writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
 
-    lines = [
+    header = (
         "| algo | seeds | reached | steps to threshold, median [range] | train wall-clock to threshold (s) "
-        "| final return, median [range] | train wall-clock (s) | ms per predict call, 1 env | ms per predict call, 8 envs |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+        "| final return, median [range] | train wall-clock (s) | ms per predict call, 1 env | ms per predict call, 8 envs |"
+    )
+    header += "".join(f" return at {step:,}, median [range] (x mf_d) |" for step in checkpoints)
+    lines = [header, "|---" * (9 + len(checkpoints)) + "|"]
     ordered = [a for a in algos if any(r["algo"] == a for r in rows)] + sorted({r["algo"] for r in rows} - set(algos))
+
+    def median_at(algo: str, step: int) -> float:
+        values = [r[f"return_at_{step}"] for r in rows if r["algo"] == algo and np.isfinite(r[f"return_at_{step}"])]
+        return statistics.median(values) if values else float("nan")
+
     for algo in ordered:
         sub = [r for r in rows if r["algo"] == algo]
         reached = sum(np.isfinite(r["steps_to_threshold"]) for r in sub)
-        lines.append(
+        line = (
             f"| {algo} | {len(sub)} | {reached}/{len(sub)} "
             f"| {_median_range([r['steps_to_threshold'] for r in sub])} "
             f"| {_median_range([r['train_wall_to_threshold_s'] for r in sub])} "
@@ -333,6 +362,11 @@ def summarize(out_dir: str, threshold: float | None, algos: Sequence[str]) -> st
             f"| {_median_range([r.get('act_ms_batch1', float('nan')) for r in sub], '{:.2f}')} "
             f"| {_median_range([r.get('act_ms_batch8', float('nan')) for r in sub], '{:.2f}')} |"
         )
+        for step in checkpoints:
+            ratio = median_at(algo, step) / median_at("mf_d", step)
+            ratio_s = f" (x{ratio:.2f})" if np.isfinite(ratio) and median_at("mf_d", step) > 0 else ""
+            line += f" {_median_range([r[f'return_at_{step}'] for r in sub], '{:.1f}')}{ratio_s} |"
+        lines.append(line)
     table = "\n".join(lines)
     with open(os.path.join(out_dir, "summary.md"), "w") as f:
         f.write(table + "\n")
@@ -383,6 +417,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--algo-kwargs", type=json.loads, default={}, help='JSON per algo, e.g. \'{"dvpmc": {"horizon": 15}}\''
     )
+    parser.add_argument(
+        "--checkpoints", type=int, nargs="*", default=[], help="env steps at which to report the median return"
+    )
+    parser.add_argument("--save-models", action="store_true", help="save the agent (and VecNormalize) at every evaluation")
     parser.add_argument("--summarize-only", action="store_true", help="rebuild table and plot from existing runs")
     parser.add_argument("--latency-only", action="store_true", help="only time actions at 1 and 8 envs (idle machine)")
     args = parser.parse_args(argv)
@@ -401,7 +439,15 @@ def main(argv: Sequence[str] | None = None) -> None:
         done = read_runs(out_dir)
         configs = [
             RunConfig(
-                algo, seed, args.env, args.budget, args.eval_freq, args.eval_episodes, out_dir, args.algo_kwargs.get(algo, {})
+                algo,
+                seed,
+                args.env,
+                args.budget,
+                args.eval_freq,
+                args.eval_episodes,
+                out_dir,
+                args.algo_kwargs.get(algo, {}),
+                args.save_models,
             )
             for seed in range(args.seeds)  # seed-major, so every algorithm has results early
             for algo in args.algos
@@ -422,7 +468,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             for path in pool.map(run_one, configs):
                 print("finished", path, flush=True)
-    print(summarize(out_dir, args.threshold, args.algos))
+    print(summarize(out_dir, args.threshold, args.algos, args.checkpoints))
     print("plot:", plot(out_dir, args.env, args.threshold, args.algos))
 
 
