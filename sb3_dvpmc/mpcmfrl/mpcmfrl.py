@@ -3,6 +3,7 @@
 import inspect
 import io
 import pathlib
+import warnings
 from collections.abc import Iterable
 from typing import Any, ClassVar, TypeVar
 
@@ -69,12 +70,17 @@ class _MPCMFRLCallback(BaseCallback):
         if self.user_callback is not None:
             self.user_callback.init_callback(self.algo)
 
-    def _current_raw_obs(self) -> np.ndarray:
+    def _current_raw_obs(self, new_obs: Any = None) -> np.ndarray:
+        """
+        The raw observation the next step starts from: ``new_obs`` of the step just taken (SB3 sets
+        ``_last_obs`` only after the callback), or ``_last_obs`` before a rollout.
+        """
         vec_normalize = self.algo.get_vec_normalize_env()
         if vec_normalize is not None:
             return np.array(vec_normalize.get_original_obs(), dtype=np.float32)
-        assert self.model._last_obs is not None
-        return np.array(self.model._last_obs, dtype=np.float32)
+        obs = self.model._last_obs if new_obs is None else new_obs
+        assert obs is not None
+        return np.array(obs, dtype=np.float32)
 
     def _on_training_start(self) -> None:
         self._sync()
@@ -91,7 +97,7 @@ class _MPCMFRLCallback(BaseCallback):
     def _on_step(self) -> bool:
         self._sync()
         self.algo._record_transitions(self._raw_obs, self.locals)
-        self._raw_obs = self._current_raw_obs()
+        self._raw_obs = self._current_raw_obs(self.locals["new_obs"])
         if self.user_callback is not None:
             self.user_callback.update_locals(self.locals)
             return self.user_callback.on_step()
@@ -244,6 +250,7 @@ class MPCMFRL(BaseAlgorithm):
         self.reward_fn = reward_fn
         self._base_progress: dict[str, Any] = {}
         self._n_model_fits = 0
+        self._n_clipped_terminals = 0
         self.replay_buffer: ReplayBuffer | None = None
 
         if _init_setup_model:
@@ -296,10 +303,7 @@ class MPCMFRL(BaseAlgorithm):
 
     # ------------------------------------------------------------------ setup
     def _setup_model(self) -> None:
-        assert self.env is not None, "MPCMFRL needs an environment to build its base learner"
-        self.base = self.base_algo(
-            self.base_policy,
-            self.env,
+        base_args = dict(
             policy_kwargs=self.policy_kwargs,
             tensorboard_log=self.tensorboard_log,
             verbose=self.verbose,
@@ -307,6 +311,16 @@ class MPCMFRL(BaseAlgorithm):
             device=self.device,
             **self.base_kwargs,
         )
+        if self.env is not None:
+            self.base = self.base_algo(self.base_policy, self.env, **base_args)
+        else:
+            # Loaded without an env (for prediction, or before set_env): build the base learner
+            # from the saved spaces, as SB3's own load() does.
+            self.base = self.base_algo(self.base_policy, None, _init_setup_model=False, **base_args)  # type: ignore[arg-type]
+            self.base.observation_space = self.observation_space
+            self.base.action_space = self.action_space
+            self.base.n_envs = self.n_envs
+            self.base._setup_model()
         for key, value in self._base_progress.items():
             setattr(self.base, key, value)
         base_policy = self.base.policy
@@ -378,6 +392,10 @@ class MPCMFRL(BaseAlgorithm):
             terminal = infos[idx].get("terminal_observation")
             if terminal is not None:
                 if vec_normalize is not None:
+                    # VecNormalize replaced the raw terminal observation by its normalised copy;
+                    # undoing it is exact unless clip_obs clipped it, which is then flagged.
+                    if vec_normalize.norm_obs and np.any(np.abs(terminal) >= vec_normalize.clip_obs):
+                        self._warn_clipped_terminal(vec_normalize.clip_obs)
                     terminal = vec_normalize.unnormalize_obs(terminal)
                 next_obs[idx] = np.asarray(terminal, dtype=np.float32)
         # Non-finite data would poison every model fitted on the dataset: refuse them at the door.
@@ -388,6 +406,15 @@ class MPCMFRL(BaseAlgorithm):
             )
         actions = self.policy.scale_action(np.asarray(step_locals["clipped_actions"], dtype=np.float32))
         self.replay_buffer.add(raw_obs, next_obs, actions, rewards, dones, infos)
+
+    def _warn_clipped_terminal(self, clip_obs: float) -> None:
+        self._n_clipped_terminals += 1
+        if self._n_clipped_terminals == 1:
+            warnings.warn(
+                f"A terminal observation was clipped by VecNormalize(clip_obs={clip_obs}); its raw value cannot be "
+                "recovered, so the dataset holds the clipped one. Raise clip_obs if this happens often "
+                "(counted in model/n_clipped_terminals)."
+            )
 
     def fit_models(self) -> dict[str, float]:
         """
@@ -408,10 +435,12 @@ class MPCMFRL(BaseAlgorithm):
             validation_fraction=self.validation_fraction,
         )
         self._n_model_fits += 1
-        for key, value in logs.items():
-            self.logger.record(key, value)
-        self.logger.record("model/n_fits", self._n_model_fits)
-        self.logger.record("model/n_transitions", len(data["obs"]))
+        if getattr(self.base, "_logger", None) is not None:  # SB3 creates the logger in learn()
+            for key, value in logs.items():
+                self.logger.record(key, value)
+            self.logger.record("model/n_fits", self._n_model_fits)
+            self.logger.record("model/n_transitions", len(data["obs"]))
+            self.logger.record("model/n_clipped_terminals", self._n_clipped_terminals)
         return logs
 
     def learn(
