@@ -1,6 +1,7 @@
 """The benchmark script: its summary statistics and one tiny end-to-end run."""
 
 import csv
+import json
 import math
 
 import pytest
@@ -51,3 +52,31 @@ def test_tiny_benchmark_writes_csv_table_and_plot(tmp_path):
 def test_bad_arguments_are_refused(tmp_path):
     with pytest.raises(SystemExit):
         benchmark.main(["--env", "Pendulum-v1", "--algos", "ppo", "--out", str(tmp_path)])
+
+
+def test_return_at_takes_the_last_evaluation_at_or_before_the_step():
+    run = rows([1.0, 2.0, 3.0], step=100)
+    assert benchmark.return_at(run, 250) == 2.0
+    assert benchmark.return_at(run, 300) == 3.0
+    assert math.isnan(benchmark.return_at(run, 50))
+
+
+def test_mpcmfrl_run_evaluates_every_ablation_on_one_training_run(tmp_path):
+    out = tmp_path / "bench"
+    tiny = {"n_steps": 64, "batch_size": 32, "n_samples": 8, "n_elites": 2, "horizon": 2, "model_gradient_steps": 5}
+    argv = ["--env", "Pendulum-v1", "--algos", "mpcmfrl", "--seeds", "1", "--budget", "256", "--eval-freq", "128"]
+    argv += ["--eval-episodes", "1", "--workers", "1", "--out", str(out), "--save-models", "--checkpoints", "256"]
+    argv += ["--algo-kwargs", json.dumps({"mpcmfrl": tiny})]
+    benchmark.main(argv)
+    for name, _, _ in benchmark.VARIANTS["mpcmfrl"]:
+        with open(out / "runs" / f"{name}_seed0.csv") as f:
+            written = list(csv.DictReader(f))
+        assert [int(r["timesteps"]) for r in written] == [128, 256]
+        assert {r["algo"] for r in written} == {name}
+    # The ablation rows come from the same agent: the saved checkpoints load as MPCMFRL.
+    from sb3_dvpmc import MPCMFRL
+
+    loaded = MPCMFRL.load(out / "runs" / "mpcmfrl_seed0_256.zip")
+    assert loaded.num_timesteps == 256
+    assert (out / "runs" / "mpcmfrl_seed0_256_vecnormalize.pkl").exists()
+    assert "return at 256" in (out / "summary.md").read_text()
