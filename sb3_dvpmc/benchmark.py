@@ -265,13 +265,21 @@ def _claim(claim_path: str) -> bool:
     return False
 
 
-def read_runs(out_dir: str) -> dict[tuple[str, int], list[dict[str, float]]]:
+def read_runs(out_dir: str, include_partial: bool = False) -> dict[tuple[str, int], list[dict[str, float]]]:
+    """
+    The evaluations of every run in ``out_dir``, keyed by (algo, seed).
+
+    :param include_partial: Also read runs still in progress (``.csv.partial``), e.g. to report a
+        benchmark that could not finish; a finished run is preferred over a partial one.
+    """
     runs: dict[tuple[str, int], list[dict[str, float]]] = {}
     runs_dir = os.path.join(out_dir, "runs")
     if not os.path.isdir(runs_dir):
         return runs
-    for name in sorted(os.listdir(runs_dir)):
-        if not name.endswith(".csv"):
+    names = sorted(os.listdir(runs_dir))
+    for name in names:
+        partial = name.endswith(".csv.partial") and include_partial and name[: -len(".partial")] not in names
+        if not (name.endswith(".csv") or partial):
             continue
         with open(os.path.join(runs_dir, name)) as f:
             rows = list(csv.DictReader(f))
@@ -314,14 +322,21 @@ def return_at(rows: list[dict[str, float]], step: int) -> float:
     return before[-1] if before else float("nan")
 
 
-def summarize(out_dir: str, threshold: float | None, algos: Sequence[str], checkpoints: Sequence[int] = ()) -> str:
+def summarize(
+    out_dir: str,
+    threshold: float | None,
+    algos: Sequence[str],
+    checkpoints: Sequence[int] = (),
+    include_partial: bool = False,
+) -> str:
     """
     Write ``summary.csv`` and ``summary.md`` and return the markdown table.
 
     :param checkpoints: Env steps at which the table also reports the median return over seeds
         (and its ratio to the median of ``mf_d``, the deterministic base policy, where present).
+    :param include_partial: Include runs still in progress (see :func:`read_runs`).
     """
-    runs = read_runs(out_dir)
+    runs = read_runs(out_dir, include_partial)
     rows = []
     for (algo, seed), run in sorted(runs.items()):
         summary: dict[str, Any] = {"algo": algo, "seed": seed, **summarize_run(run, threshold)}
@@ -373,14 +388,14 @@ def summarize(out_dir: str, threshold: float | None, algos: Sequence[str], check
     return table
 
 
-def plot(out_dir: str, env_id: str, threshold: float | None, algos: Sequence[str]) -> str:
+def plot(out_dir: str, env_id: str, threshold: float | None, algos: Sequence[str], include_partial: bool = False) -> str:
     """Learning curves: median over seeds with the min-max band, one line per algorithm."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = read_runs(out_dir)
+    runs = read_runs(out_dir, include_partial)
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for algo in sorted({a for a, _ in runs}, key=lambda a: (a not in algos, a)):
         curves = [run for (a, _), run in runs.items() if a == algo]
@@ -421,6 +436,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--checkpoints", type=int, nargs="*", default=[], help="env steps at which to report the median return"
     )
     parser.add_argument("--save-models", action="store_true", help="save the agent (and VecNormalize) at every evaluation")
+    parser.add_argument(
+        "--include-partial", action="store_true", help="also summarise runs still in progress (.csv.partial)"
+    )
     parser.add_argument("--summarize-only", action="store_true", help="rebuild table and plot from existing runs")
     parser.add_argument("--latency-only", action="store_true", help="only time actions at 1 and 8 envs (idle machine)")
     args = parser.parse_args(argv)
@@ -468,8 +486,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             for path in pool.map(run_one, configs):
                 print("finished", path, flush=True)
-    print(summarize(out_dir, args.threshold, args.algos, args.checkpoints))
-    print("plot:", plot(out_dir, args.env, args.threshold, args.algos))
+    print(summarize(out_dir, args.threshold, args.algos, args.checkpoints, args.include_partial))
+    print("plot:", plot(out_dir, args.env, args.threshold, args.algos, args.include_partial))
 
 
 if __name__ == "__main__":

@@ -80,3 +80,12 @@ def test_mpcmfrl_run_evaluates_every_ablation_on_one_training_run(tmp_path):
     assert loaded.num_timesteps == 256
     assert (out / "runs" / "mpcmfrl_seed0_256_vecnormalize.pkl").exists()
     assert "return at 256" in (out / "summary.md").read_text()
+
+
+def test_partial_runs_are_read_only_on_request(tmp_path):
+    runs_dir = tmp_path / "runs"
+    runs_dir.mkdir()
+    header = ",".join(benchmark.RUN_FIELDS)
+    (runs_dir / "mpcmfrl_seed0.csv.partial").write_text(header + "\nmpcmfrl,0,100,5.0,0.0,1.0,1.0\n")
+    assert benchmark.read_runs(str(tmp_path)) == {}
+    assert [r["mean_return"] for r in benchmark.read_runs(str(tmp_path), include_partial=True)[("mpcmfrl", 0)]] == [5.0]
