@@ -266,7 +266,10 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the env")
     parser.add_argument("-o", "--output", default=None, help="output PNG (default: in the run's folder)")
     parser.add_argument("--device", default="cpu", help="torch device")
+    parser.add_argument("--num-threads", type=int, default=-1, help="torch threads (-1: torch's default)")
     args = parser.parse_args()
+    if args.num_threads > 0:
+        th.set_num_threads(args.num_threads)
     result = diagnose(
         args.algo,
         args.env,
