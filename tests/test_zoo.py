@@ -95,7 +95,8 @@ def test_train_writes_the_zoo_layout(trained: dict[str, Any]) -> None:
     with open(run / ENV_ID / "config.yml") as f:
         config = dict(yaml.load(f, Loader=yaml.UnsafeLoader))
     # The entry of our file, with the -params overrides.
-    assert config["n_timesteps"] == yaml.safe_load((REPO_ROOT / "hyperparams" / f"{algo}.yml").read_text())[ENV_ID]["n_timesteps"]
+    entry = yaml.safe_load((REPO_ROOT / "hyperparams" / f"{algo}.yml").read_text())[ENV_ID]
+    assert config["n_timesteps"] == entry["n_timesteps"]
     tiny = dict(param.split(":", 1) for param in TINY_PARAMS[algo])
     assert config["horizon"] == int(tiny["horizon"])
     model = zoo.ZOO_ALGORITHMS[algo].algo_class.load(run / f"{ENV_ID}.zip")
@@ -115,7 +116,10 @@ def test_enjoy_loads_and_runs_the_trained_agent(trained: dict[str, Any]) -> None
 
 def test_record_video_writes_a_video(trained: dict[str, Any], tmp_path: Path) -> None:
     if os.environ.get("MUJOCO_GL", "osmesa") == "osmesa" and ctypes.util.find_library("OSMesa") is None:
-        pytest.skip("no offscreen GL: MuJoCo renders offscreen with MUJOCO_GL=osmesa, which needs libOSMesa (apt-get install libosmesa6)")
+        pytest.skip(
+            "no offscreen GL: MuJoCo renders offscreen with MUJOCO_GL=osmesa, "
+            "which needs libOSMesa (apt-get install libosmesa6)"
+        )
     run_module(
         "sb3_dvpmc.record_video",
         *("--algo", trained["algo"], "--env", ENV_ID, "-f", "logs", "-n", "40", "-o", str(tmp_path)),
@@ -320,7 +324,9 @@ def run_train_in_process(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, *args:
     main()
 
 
-def test_unknown_algo_gets_the_zoo_error(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_unknown_algo_gets_the_zoo_error(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     with pytest.raises(SystemExit) as error:
         run_train_in_process(monkeypatch, tmp_path, "--algo", "dvpcm", "--env", ENV_ID)
     assert error.value.code == 2
