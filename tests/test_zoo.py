@@ -410,3 +410,54 @@ def test_predictive_model_refuses_agents_without_one() -> None:
         predictive_model(SAC("MlpPolicy", "Pendulum-v1", buffer_size=10))
     dvpmc = sb3_dvpmc.DVPMC("MlpPolicy", ENV_ID, buffer_size=10)
     assert predictive_model(dvpmc) is dvpmc.policy.dynamics
+
+
+# ----------------------------------------------------------------------------- slow checks
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_regular_install_runs_from_another_folder(tmp_path: Path) -> None:
+    """A wheel (not an editable install) in a fresh venv finds its hyperparameter files from any folder."""
+    wheels, venv, elsewhere = tmp_path / "wheels", tmp_path / "venv", tmp_path / "elsewhere"
+    build = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(REPO_ROOT)],
+        capture_output=True,
+        text=True,
+    )
+    if build.returncode != 0:
+        pytest.skip(f"cannot build a wheel here (pip needs setuptools and wheel from a package index): {build.stderr[-500:]}")
+    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True)
+    python = str(venv / "bin" / "python")
+    wheel = next(wheels.glob("sb3_dvpmc-*.whl"))
+    subprocess.run([python, "-m", "pip", "install", "--no-deps", "-q", str(wheel)], check=True)
+    elsewhere.mkdir()
+    env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}
+    result = subprocess.run(
+        [python, "-m", "sb3_dvpmc.train", "--algo", "dvpmc", "--env", ENV_ID, "-n", "200", "--seed", "0"]
+        + ["--eval-freq", "-1", "--num-threads", "1", "-params", *TINY_PARAMS["dvpmc"]],
+        cwd=elsewhere,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    where = [python, "-c", "import sb3_dvpmc.zoo as z; print(z.HYPERPARAMS_DIR)"]
+    installed = subprocess.run(where, cwd=elsewhere, env=env, capture_output=True, text=True).stdout.strip()
+    assert str(venv) in installed
+    assert f"Loading hyperparameters from: {installed}/dvpmc.yml" in result.stdout
+    assert (elsewhere / "logs" / "dvpmc" / f"{ENV_ID}_1" / f"{ENV_ID}.zip").is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(3600)
+def test_zoo_training_with_the_tuned_entry_balances_the_pendulum(tmp_path: Path) -> None:
+    """``python -m sb3_dvpmc.train`` with hyperparams/dvpmc.yml as it is (6,000 steps) reaches the benchmark's level."""
+    run_module(
+        "sb3_dvpmc.train",
+        *("--algo", "dvpmc", "--env", ENV_ID, "--seed", "0", "--num-threads", "1"),
+        *("--eval-freq", "6000", "--eval-episodes", "5"),
+        cwd=tmp_path,
+        timeout=3500,
+    )
+    evaluations = np.load(tmp_path / "logs" / "dvpmc" / f"{ENV_ID}_1" / "evaluations.npz")
+    assert list(evaluations["timesteps"]) == [6000]
+    assert evaluations["results"][-1].mean() >= 900.0
