@@ -294,7 +294,8 @@ class ExperimentManager(rl_zoo3.exp_manager.ExperimentManager):
     :param args: The parsed command line of ``rl_zoo3.train``.
     :param algo: Zoo name of the algorithm.
     :param env_id: Gymnasium id of the env.
-    :param kwargs: The other arguments of rl_zoo3's ``ExperimentManager``, unchanged.
+    :param more_args: The other positional arguments of rl_zoo3's ``ExperimentManager``, unchanged.
+    :param kwargs: Its keyword arguments, unchanged (``config``: an explicit file, ``-conf``, wins).
     """
 
     def __init__(self, args: Any, algo: str, env_id: str, *more_args: Any, **kwargs: Any) -> None:

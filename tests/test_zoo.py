@@ -369,6 +369,19 @@ def test_command_line_key_in_an_entry_points_to_the_flag(tmp_path: Path) -> None
         make_manager(tmp_path, "dvpmc", ENV_ID, config=str(conf)).setup_experiment()
 
 
+def test_key_check_accepts_every_entry_of_the_zoo_files() -> None:
+    zoo.register()
+    zoo_dir = Path(rl_zoo3.__file__).parent / "hyperparams"
+    checked = 0
+    for path in sorted(zoo_dir.glob("*.yml")):
+        if path.stem not in rl_zoo3.ALGOS:
+            continue  # her.yml: the Zoo's legacy file, no algorithm of that name
+        for env_id, entry in yaml.safe_load(path.read_text()).items():
+            zoo.check_hyperparams_keys(path.stem, env_id, dict(entry), str(path))
+            checked += 1
+    assert checked > 100
+
+
 def test_missing_hyperparams_file_is_named(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(zoo, "HYPERPARAMS_DIR", tmp_path / "nowhere")
     manager = make_manager(tmp_path, "dvpmc", ENV_ID)
