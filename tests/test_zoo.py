@@ -215,6 +215,30 @@ def test_register_adds_our_algorithms_to_the_zoo_tables() -> None:
     assert ("mpcmfrl" in zoo.ZOO_ALGORITHMS) == hasattr(sb3_dvpmc, "MPCMFRL")
 
 
+def test_mpcmfrl_joins_the_registry_once_the_package_has_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    from stable_baselines3 import PPO
+
+    class FakeMPCMFRL(PPO):
+        """Stands in for MPCMFRL: its own arguments, the rest forwarded to the base learner."""
+
+        def __init__(self, policy: Any, env: Any, base_algo: str = "trpo", horizon: int = 5, **base_kwargs: Any) -> None:
+            raise AssertionError("not constructed in this test")
+
+    monkeypatch.setattr(sb3_dvpmc, "MPCMFRL", FakeMPCMFRL, raising=False)
+    entry = zoo._algorithms()["mpcmfrl"]
+    assert entry.algo_class is FakeMPCMFRL and entry.sampler is zoo.sample_mpcmfrl_params
+    monkeypatch.setitem(zoo.ZOO_ALGORITHMS, "mpcmfrl", entry)
+    monkeypatch.setitem(rl_zoo3.ALGOS, "mpcmfrl", FakeMPCMFRL)
+    # Keys are MPCMFRL's own plus those of the chosen base learner (TRPO by default).
+    assert {"horizon", "base_algo", "cg_max_steps", "n_steps"} <= zoo.accepted_keys("mpcmfrl", {})
+    with_ppo = zoo.accepted_keys("mpcmfrl", {"base_algo": "ppo"})
+    assert "clip_range" in with_ppo and "cg_max_steps" not in with_ppo
+    expected = r"Unknown mpcmfrl hyperparameter\(s\) \['cg_max_steps'\] in the 'Reacher-v5' entry of f.yml"
+    with pytest.raises(ValueError, match=expected):
+        zoo.check_hyperparams_keys("mpcmfrl", "Reacher-v5", {"base_algo": "ppo", "cg_max_steps": 5}, "f.yml")
+    assert zoo.default_hyperparams_file("mpcmfrl", "Reacher-v5") == str(zoo.HYPERPARAMS_DIR / "mpcmfrl.yml")
+
+
 def test_dvpmc_sampler_gives_constructor_arguments() -> None:
     params = {
         "horizon": 7,
