@@ -4,6 +4,7 @@ import argparse
 import configparser
 import ctypes.util
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -306,6 +307,21 @@ def _entries() -> list[tuple[str, str]]:
         for path in sorted((REPO_ROOT / "hyperparams").glob("*.yml"))
         for env_id in yaml.safe_load(path.read_text())
     ]
+
+
+@pytest.mark.parametrize("path", sorted((REPO_ROOT / "hyperparams").glob("*.yml")), ids=lambda path: path.name)
+def test_every_entry_says_what_it_reached_and_how(path: Path) -> None:
+    lines = path.read_text().splitlines()
+    for env_id in yaml.safe_load(path.read_text()):
+        start = lines.index(f"{env_id}:")
+        comment = []
+        for line in reversed(lines[:start]):
+            if not line.startswith("#"):
+                break
+            comment.append(line)
+        text = " ".join(comment)
+        assert "python -m sb3_dvpmc." in text, f"{path.name}: {env_id} has no comment with the command that measured it"
+        assert re.search(r"\d", text), f"{path.name}: the {env_id} entry's comment gives no result"
 
 
 def make_manager(tmp_path: Path, algo: str, env_id: str, **kwargs: Any) -> zoo.ExperimentManager:
