@@ -24,6 +24,8 @@ from sb3_dvpmc.diagnose import horizon_errors, open_loop_predictions, predictive
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 ENV_ID = "InvertedPendulum-v5"
+#: The env each algorithm's command-line tests train on: one with an entry in its hyperparams file.
+TEST_ENV = {"dvpmc": ENV_ID, "mpcmfrl": "Reacher-v5"}
 
 #: Per algorithm: ``-params`` overrides that keep a command-line run to seconds.
 TINY_PARAMS: dict[str, list[str]] = {
@@ -39,8 +41,19 @@ TINY_PARAMS: dict[str, list[str]] = {
         "model_train_freq:100",
         "policy_kwargs:dict(dynamics_net_arch=[32,32],value_net_arch=[32,32],reward_net_arch=[32,32],termination_net_arch=[16])",
     ],
-    # Draft for MPCMFRL (its tests skip until the class and hyperparams/mpcmfrl.yml exist).
-    "mpcmfrl": ["horizon:2", "n_samples:16", "n_elites:4", "n_steps:128", "batch_size:64"],
+    # One env and rollouts of 150 steps, so that a 300-step run ends exactly at 300 steps.
+    "mpcmfrl": [
+        "n_envs:1",
+        "horizon:2",
+        "n_samples:16",
+        "n_elites:4",
+        "n_steps:150",
+        "batch_size:50",
+        "n_critic_updates:2",
+        "model_gradient_steps:10",
+        "dynamics_net_arch:[32,32]",
+        "reward_net_arch:[32,32]",
+    ],
 }
 
 #: The algorithms the Zoo commands are tested with: the registered ones, plus MPCMFRL as a visible skip.
@@ -70,37 +83,39 @@ def run_module(module: str, *args: str, cwd: Path, timeout: float = 300) -> subp
 def trained(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """One tiny training run per algorithm through ``python -m sb3_dvpmc.train``."""
     algo = request.param
+    env_id = TEST_ENV[algo]
     workdir = tmp_path_factory.mktemp(f"zoo_{algo}")
     result = run_module(
         "sb3_dvpmc.train",
-        *("--algo", algo, "--env", ENV_ID, "-n", "300", "--seed", "0", "-f", "logs"),
+        *("--algo", algo, "--env", env_id, "-n", "300", "--seed", "0", "-f", "logs"),
         *("--eval-freq", "150", "--eval-episodes", "1", "--save-freq", "150", "--num-threads", "1"),
         *("-params", *TINY_PARAMS[algo]),
         cwd=workdir,
     )
-    return {"algo": algo, "workdir": workdir, "run": workdir / "logs" / algo / f"{ENV_ID}_1", "stdout": result.stdout}
+    run = workdir / "logs" / algo / f"{env_id}_1"
+    return {"algo": algo, "env": env_id, "workdir": workdir, "run": run, "stdout": result.stdout}
 
 
 # ----------------------------------------------------------------------------- commands
 def test_train_writes_the_zoo_layout(trained: dict[str, Any]) -> None:
     from stable_baselines3.common.monitor import load_results
 
-    run, algo = trained["run"], trained["algo"]
+    run, algo, env_id = trained["run"], trained["algo"], trained["env"]
     assert f"Loading hyperparameters from: {zoo.HYPERPARAMS_DIR / f'{algo}.yml'}" in trained["stdout"]
-    assert (run / f"{ENV_ID}.zip").is_file()
+    assert (run / f"{env_id}.zip").is_file()
     assert (run / "rl_model_300_steps.zip").is_file()  # --save-freq checkpoints
     evaluations = np.load(run / "evaluations.npz")  # what rl_zoo3's plotting scripts read
     assert list(evaluations["timesteps"]) == [150, 300]
     assert evaluations["results"].shape == (2, 1)
     assert len(load_results(str(run))) > 0  # the Monitor file of the training episodes
-    with open(run / ENV_ID / "config.yml") as f:
+    with open(run / env_id / "config.yml") as f:
         config = dict(yaml.load(f, Loader=yaml.UnsafeLoader))
     # The entry of our file, with the -params overrides.
-    entry = yaml.safe_load((REPO_ROOT / "hyperparams" / f"{algo}.yml").read_text())[ENV_ID]
+    entry = yaml.safe_load((REPO_ROOT / "hyperparams" / f"{algo}.yml").read_text())[env_id]
     assert config["n_timesteps"] == entry["n_timesteps"]
     tiny = dict(param.split(":", 1) for param in TINY_PARAMS[algo])
     assert config["horizon"] == int(tiny["horizon"])
-    model = zoo.ZOO_ALGORITHMS[algo].algo_class.load(run / f"{ENV_ID}.zip")
+    model = zoo.ZOO_ALGORITHMS[algo].algo_class.load(run / f"{env_id}.zip")
     assert model.num_timesteps == 300
     assert model.horizon == config["horizon"]
 
@@ -108,11 +123,12 @@ def test_train_writes_the_zoo_layout(trained: dict[str, Any]) -> None:
 def test_enjoy_loads_and_runs_the_trained_agent(trained: dict[str, Any]) -> None:
     result = run_module(
         "sb3_dvpmc.enjoy",
-        *("--algo", trained["algo"], "--env", ENV_ID, "-f", "logs", "--no-render", "-n", "150", "--num-threads", "1"),
+        *("--algo", trained["algo"], "--env", trained["env"], "-f", "logs", "--no-render", "-n", "150", "--num-threads", "1"),
         cwd=trained["workdir"],
     )
-    assert f"Loading logs/{trained['algo']}/{ENV_ID}_1/{ENV_ID}.zip" in result.stdout
-    assert "Mean reward:" in result.stdout  # at least one episode ended (the tiny agent drops the pole)
+    algo, env_id = trained["algo"], trained["env"]
+    assert f"Loading logs/{algo}/{env_id}_1/{env_id}.zip" in result.stdout
+    assert "Mean reward:" in result.stdout  # at least one episode ended
 
 
 def test_record_video_writes_a_video(trained: dict[str, Any], tmp_path: Path) -> None:
@@ -123,7 +139,7 @@ def test_record_video_writes_a_video(trained: dict[str, Any], tmp_path: Path) ->
         )
     run_module(
         "sb3_dvpmc.record_video",
-        *("--algo", trained["algo"], "--env", ENV_ID, "-f", "logs", "-n", "40", "-o", str(tmp_path)),
+        *("--algo", trained["algo"], "--env", trained["env"], "-f", "logs", "-n", "40", "-o", str(tmp_path)),
         cwd=trained["workdir"],
     )
     videos = list(tmp_path.glob("*.mp4"))
@@ -141,7 +157,7 @@ def test_diagnose_writes_its_png(trained: dict[str, Any], tmp_path: Path) -> Non
     out = tmp_path / "diagnostic.png"
     result = run_module(
         "sb3_dvpmc.diagnose",
-        *("--algo", "dvpmc", "--env", ENV_ID, "-f", "logs", "--horizon", "4", "-n", "200", "-o", str(out)),
+        *("--algo", "dvpmc", "--env", trained["env"], "-f", "logs", "--horizon", "4", "-n", "200", "-o", str(out)),
         cwd=trained["workdir"],
     )
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -153,12 +169,12 @@ def test_diagnose_writes_its_png(trained: dict[str, Any], tmp_path: Path) -> Non
 def test_tiny_optimize(algo: str, tmp_path: Path) -> None:
     run_module(
         "sb3_dvpmc.train",
-        *("--algo", algo, "--env", ENV_ID, "-n", "200", "--seed", "0", "-f", "logs", "--num-threads", "1"),
+        *("--algo", algo, "--env", TEST_ENV[algo], "-n", "200", "--seed", "0", "-f", "logs", "--num-threads", "1"),
         *("-optimize", "--n-trials", "2", "--sampler", "random", "--pruner", "none", "--n-evaluations", "1"),
         *("--eval-episodes", "1", "--no-optim-plots", "-params", *TINY_PARAMS[algo]),
         cwd=tmp_path,
     )
-    reports = list((tmp_path / "logs" / algo).glob(f"report_{ENV_ID}_2-trials-200-random-none_*.csv"))
+    reports = list((tmp_path / "logs" / algo).glob(f"report_{TEST_ENV[algo]}_2-trials-200-random-none_*.csv"))
     assert len(reports) == 1
     import pandas as pd
 
@@ -313,7 +329,8 @@ def _entries() -> list[tuple[str, str]]:
 def test_every_entry_says_what_it_reached_and_how(path: Path) -> None:
     lines = path.read_text().splitlines()
     for env_id in yaml.safe_load(path.read_text()):
-        start = lines.index(f"{env_id}:")
+        # The entry's key line, possibly with a YAML anchor (``Env-v5: &defaults``).
+        start = next(i for i, line in enumerate(lines) if line == f"{env_id}:" or line.startswith(f"{env_id}: &"))
         comment = []
         for line in reversed(lines[:start]):
             if not line.startswith("#"):
@@ -342,7 +359,14 @@ def test_every_entry_builds_its_model(algo: str, env_id: str, tmp_path: Path) ->
     entry = yaml.safe_load((REPO_ROOT / "hyperparams" / f"{algo}.yml").read_text())[env_id]
     assert dict(saved) == entry
     for key, value in entry.items():
-        if key not in zoo.ZOO_KEYS and key != "policy":
+        if key in zoo.ZOO_KEYS or key == "policy":
+            continue
+        if key == "base_algo":  # MPCMFRL resolves the name to the class
+            assert model.base_algo.__name__.lower() == value
+        elif key in getattr(model, "base_kwargs", {}):  # forwarded by MPCMFRL to its base learner
+            actual = getattr(model.base, key)
+            assert (actual(1.0) if callable(actual) else actual) == value, key  # the Zoo wraps learning rates
+        else:
             assert getattr(model, key) == value, key
     assert manager.n_timesteps == int(entry["n_timesteps"])
 
