@@ -359,7 +359,8 @@ def summarize(
     )
     header += "".join(f" return at {step:,}, median [range] (x mf_d) |" for step in checkpoints)
     lines = [header, "|---" * (9 + len(checkpoints)) + "|"]
-    ordered = [a for a in algos if any(r["algo"] == a for r in rows)] + sorted({r["algo"] for r in rows} - set(algos))
+    rows_of = [name for algo in algos for name, _, _ in VARIANTS.get(algo, [(algo, {}, True)])]  # ablations after their run
+    ordered = [a for a in rows_of if any(r["algo"] == a for r in rows)] + sorted({r["algo"] for r in rows} - set(rows_of))
 
     def median_at(algo: str, step: int) -> float:
         values = [r[f"return_at_{step}"] for r in rows if r["algo"] == algo and np.isfinite(r[f"return_at_{step}"])]
