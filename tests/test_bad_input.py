@@ -64,9 +64,9 @@ def test_dict_observations_without_her_are_rejected():
         DVPMC("MlpPolicy", ToyEnv(DICT_OBS, BOX_ACT))
 
 
-def test_dict_observations_with_her_are_rejected():
-    with pytest.raises(ValueError, match="goal-based Dict observations with HerReplayBuffer"):
-        DVPMC("MlpPolicy", ToyEnv(DICT_OBS, BOX_ACT), replay_buffer_class=HerReplayBuffer)
+def test_her_on_an_env_without_compute_reward_is_rejected():
+    with pytest.raises(ValueError, match="needs an env with a method compute_reward.*has no compute_reward"):
+        DVPMC("MultiInputPolicy", ToyEnv(DICT_OBS, BOX_ACT), replay_buffer_class=HerReplayBuffer)
 
 
 @pytest.mark.parametrize(

@@ -1,11 +1,15 @@
 """Read the stored transitions of an SB3 replay buffer as one flat dataset."""
 
 import numpy as np
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
+from sb3_dvpmc.common.goals import flatten_goal_obs
 
-def buffer_transitions(buffer: ReplayBuffer, vec_normalize_env: VecNormalize | None = None) -> dict[str, np.ndarray]:
+
+def buffer_transitions(
+    buffer: ReplayBuffer | DictReplayBuffer, vec_normalize_env: VecNormalize | None = None
+) -> dict[str, np.ndarray]:
     """
     All valid transitions of ``buffer``, flattened over time and envs.
 
@@ -13,7 +17,11 @@ def buffer_transitions(buffer: ReplayBuffer, vec_normalize_env: VecNormalize | N
     does, so models fitted here see what the policy and the value model see. ``terminated`` excludes
     time-limit truncations.
 
-    :param buffer: An SB3 ``ReplayBuffer`` with Box observations.
+    Goal-based Dict observations (a ``HerReplayBuffer``) come flat in the layout of
+    :func:`~sb3_dvpmc.common.goals.flatten_goal_obs`, with the goals each transition really had: the
+    dynamics do not depend on the goal, so the models need no relabelled copies.
+
+    :param buffer: An SB3 ``ReplayBuffer`` with Box observations, or a ``HerReplayBuffer``.
     :param vec_normalize_env: The ``VecNormalize`` wrapper of the training env, if any.
     :return: ``obs``, ``actions`` (scaled to [-1, 1]), ``next_obs``, ``rewards`` and ``terminated``.
     """
@@ -23,11 +31,6 @@ def buffer_transitions(buffer: ReplayBuffer, vec_normalize_env: VecNormalize | N
         # As in ``buffer.sample()``: the transition at ``pos`` is invalid, its observation was
         # overwritten by the next observation of the newest transition.
         idx = idx[idx != buffer.pos]
-    obs = buffer.observations[idx]
-    if buffer.optimize_memory_usage:
-        next_obs = buffer.observations[(idx + 1) % buffer.buffer_size]
-    else:
-        next_obs = buffer.next_observations[idx]
     dones = buffer.dones[idx]
     timeouts = buffer.timeouts[idx] if buffer.handle_timeout_termination else np.zeros_like(dones)
     n = len(idx) * buffer.n_envs
@@ -35,10 +38,25 @@ def buffer_transitions(buffer: ReplayBuffer, vec_normalize_env: VecNormalize | N
     def flat(x: np.ndarray) -> np.ndarray:
         return x.reshape(n, *x.shape[2:]).astype(np.float32)
 
-    obs_flat, next_flat, rewards = flat(obs), flat(next_obs), flat(buffer.rewards[idx])
+    if isinstance(buffer, DictReplayBuffer):
+        obs_dict = {key: flat(value[idx]) for key, value in buffer.observations.items()}
+        next_dict = {key: flat(value[idx]) for key, value in buffer.next_observations.items()}
+        if vec_normalize_env is not None:
+            obs_dict = vec_normalize_env.normalize_obs(obs_dict)  # type: ignore[assignment]
+            next_dict = vec_normalize_env.normalize_obs(next_dict)  # type: ignore[assignment]
+        obs_flat, next_flat = flatten_goal_obs(obs_dict), flatten_goal_obs(next_dict)
+    else:
+        obs = buffer.observations[idx]
+        if buffer.optimize_memory_usage:
+            next_obs = buffer.observations[(idx + 1) % buffer.buffer_size]
+        else:
+            next_obs = buffer.next_observations[idx]
+        obs_flat, next_flat = flat(obs), flat(next_obs)
+        if vec_normalize_env is not None:
+            obs_flat = np.asarray(vec_normalize_env.normalize_obs(obs_flat), dtype=np.float32)
+            next_flat = np.asarray(vec_normalize_env.normalize_obs(next_flat), dtype=np.float32)
+    rewards = flat(buffer.rewards[idx])
     if vec_normalize_env is not None:
-        obs_flat = np.asarray(vec_normalize_env.normalize_obs(obs_flat), dtype=np.float32)
-        next_flat = np.asarray(vec_normalize_env.normalize_obs(next_flat), dtype=np.float32)
         rewards = vec_normalize_env.normalize_reward(rewards).astype(np.float32)
     return {
         "obs": obs_flat.reshape(n, -1),

@@ -1,5 +1,6 @@
 """Learned models shared by the model-based algorithms: dynamics, reward, termination and value."""
 
+import numpy as np
 import torch as th
 from torch import nn
 
@@ -48,6 +49,8 @@ class PredictiveModel(nn.Module):
     :param net_arch: Hidden layer widths.
     :param activation_fn: Activation function.
     :param batch_norm: Use batch normalisation between layers.
+    :param fixed_dim: Trailing entries of the observation that the model neither reads nor changes
+        (the desired goal of goal-based tasks, held fixed along imagined trajectories).
     """
 
     def __init__(
@@ -57,25 +60,40 @@ class PredictiveModel(nn.Module):
         net_arch: list[int],
         activation_fn: type[nn.Module] = nn.ReLU,
         batch_norm: bool = False,
+        fixed_dim: int = 0,
     ) -> None:
         super().__init__()
         self.obs_dim = obs_dim
         self.action_dim = action_dim
-        self.obs_normalizer = Normalizer((obs_dim,))
-        self.delta_normalizer = Normalizer((obs_dim,))
-        self.net = build_mlp(obs_dim + action_dim, obs_dim, net_arch, activation_fn, batch_norm)
+        self.fixed_dim = fixed_dim
+        moving_dim = obs_dim - fixed_dim
+        self.obs_normalizer = Normalizer((moving_dim,))
+        self.delta_normalizer = Normalizer((moving_dim,))
+        self.net = build_mlp(moving_dim + action_dim, moving_dim, net_arch, activation_fn, batch_norm)
+
+    def _moving(self, obs: th.Tensor) -> th.Tensor:
+        return obs[..., : self.obs_dim - self.fixed_dim]
+
+    def set_normalizers(self, obs: np.ndarray, next_obs: np.ndarray) -> None:
+        """Input and target statistics from stored transitions ``(n, obs_dim)``."""
+        moving = self.obs_dim - self.fixed_dim
+        self.obs_normalizer.set_from_data(obs[:, :moving])
+        self.delta_normalizer.set_from_data(next_obs[:, :moving] - obs[:, :moving])
 
     def forward_normalized(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
         """Normalised state difference predicted for raw ``obs`` and scaled ``action``."""
-        return self.net(th.cat([self.obs_normalizer.normalize(obs), action], dim=-1))
+        return self.net(th.cat([self.obs_normalizer.normalize(self._moving(obs)), action], dim=-1))
 
     def forward(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
         """Predicted next observation (raw scale) for raw ``obs`` and scaled ``action``."""
-        return obs + self.delta_normalizer.unnormalize(self.forward_normalized(obs, action))
+        moved = self._moving(obs) + self.delta_normalizer.unnormalize(self.forward_normalized(obs, action))
+        if self.fixed_dim == 0:
+            return moved
+        return th.cat([moved, obs[..., moved.shape[-1] :]], dim=-1)
 
     def loss(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         """MSE between predicted and true normalised state differences (seed 000, Algorithm 1 line 19)."""
-        target = self.delta_normalizer.normalize(next_obs - obs)
+        target = self.delta_normalizer.normalize(self._moving(next_obs) - self._moving(obs))
         return th.mean((self.forward_normalized(obs, action) - target) ** 2)
 
 
@@ -146,12 +164,20 @@ class ValueModel(nn.Module):
     :param obs_dim: Size of the observation.
     :param net_arch: Hidden layer widths.
     :param activation_fn: Activation function.
+    :param normalize_input: Standardise the input with statistics of the data (set by the algorithm at
+        every model fit). Goal-conditioned values V(s, g) need it: goals differ by centimetres around
+        a workspace offset of a metre.
     """
 
-    def __init__(self, obs_dim: int, net_arch: list[int], activation_fn: type[nn.Module] = nn.ReLU) -> None:
+    def __init__(
+        self, obs_dim: int, net_arch: list[int], activation_fn: type[nn.Module] = nn.ReLU, normalize_input: bool = False
+    ) -> None:
         super().__init__()
+        self.obs_normalizer = Normalizer((obs_dim,)) if normalize_input else None
         self.net = build_mlp(obs_dim, 1, net_arch, activation_fn)
 
     def forward(self, obs: th.Tensor) -> th.Tensor:
         """Value of raw observations, shape ``(batch,)``."""
+        if self.obs_normalizer is not None:
+            obs = self.obs_normalizer.normalize(obs)
         return self.net(obs).squeeze(-1)

@@ -19,13 +19,13 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
-from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 from torch.nn import functional as F
 
 from sb3_dvpmc.common.buffer_utils import buffer_transitions
+from sb3_dvpmc.common.goals import GoalReward, check_goal_env, check_goal_spaces, flatten_goal_obs, is_goal_based
 from sb3_dvpmc.common.planners import PLANNERS, make_planner
 from sb3_dvpmc.common.scoring import OBJECTIVES, TransitionFn
-from sb3_dvpmc.dvpmc.policies import DVPMCPolicy, MlpPolicy
+from sb3_dvpmc.dvpmc.policies import DVPMCPolicy, MlpPolicy, MultiInputPolicy
 
 SelfDVPMC = TypeVar("SelfDVPMC", bound="DVPMC")
 
@@ -41,11 +41,18 @@ class DVPMC(OffPolicyAlgorithm):
     buffer, rollout collection, ``learning_starts``, ``train_freq``/``gradient_steps``, action noise,
     callbacks and the logger.
 
+    Goal-based tasks (the seed's flag g, Algorithm 1 lines 23-29) are detected, not configured: a Dict
+    observation space with ``observation``/``achieved_goal``/``desired_goal`` and
+    ``replay_buffer_class=HerReplayBuffer`` (SB3's, which relabels with achieved goals). The value
+    model becomes V(s, g), trained by TD on the buffer's relabelled minibatches, and the planner scores
+    predicted achieved goals with the env's own ``compute_reward`` (see ``docs/her.md``).
+
     Differences to the seed, all optional: the default objective ``"reward_value"`` adds a learned
     reward model (the seed's suggested improvement) and a learned termination classifier that cuts
     imagined trajectories; ``objective="value", learn_termination=False`` is the seed's objective.
 
-    :param policy: The policy model to use (``"MlpPolicy"`` or :class:`DVPMCPolicy`).
+    :param policy: The policy model to use (``"MlpPolicy"``, ``"MultiInputPolicy"`` for goal-based Dict
+        observations, or :class:`DVPMCPolicy`).
     :param env: The environment to learn from (if registered in Gym, can be str).
     :param learning_rate: Learning rate of the value model, a float or a schedule.
     :param buffer_size: Size of the replay buffer, which is also the dataset D of the predictive model.
@@ -56,7 +63,8 @@ class DVPMC(OffPolicyAlgorithm):
     :param train_freq: Update the value model every ``train_freq`` steps (int or ``(n, "step"|"episode")``).
     :param gradient_steps: TD updates per training round (``-1``: as many as env steps collected).
     :param action_noise: Optional exploration noise added to the planner's action.
-    :param replay_buffer_class: Replay buffer class (``None``: SB3's ``ReplayBuffer``).
+    :param replay_buffer_class: Replay buffer class (``None``: SB3's ``ReplayBuffer``; SB3's
+        ``HerReplayBuffer`` for goal-based tasks).
     :param replay_buffer_kwargs: Keyword arguments of the replay buffer.
     :param optimize_memory_usage: SB3's memory-efficient replay buffer variant.
     :param planner: Planner name, one of ``"cem"``.
@@ -86,7 +94,7 @@ class DVPMC(OffPolicyAlgorithm):
     :param _init_setup_model: Whether or not to build the networks at the creation of the instance.
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "MultiInputPolicy": MultiInputPolicy}
     policy: DVPMCPolicy
 
     def __init__(
@@ -149,6 +157,13 @@ class DVPMC(OffPolicyAlgorithm):
         if env is not None:
             env = maybe_make_env(env, verbose)
             self._check_spaces(env.observation_space, env.action_space, replay_buffer_class)
+            if is_goal_based(env.observation_space, replay_buffer_class):
+                check_goal_env(env)
+                if reward_fn is not None:
+                    raise ValueError(
+                        "DVPMC on a goal-based task takes its rewards from the env's compute_reward; "
+                        "reward_fn is supported for Box observations only."
+                    )
         super().__init__(
             policy,
             env,
@@ -243,14 +258,13 @@ class DVPMC(OffPolicyAlgorithm):
                 "only continuous gymnasium.spaces.Box action spaces are supported."
             )
         if isinstance(observation_space, spaces.Dict):
-            if replay_buffer_class is not None and issubclass(replay_buffer_class, HerReplayBuffer):
-                raise ValueError(
-                    "DVPMC does not support goal-based Dict observations with HerReplayBuffer yet; "
-                    "supported: flat Box observations."
-                )
+            if is_goal_based(observation_space, replay_buffer_class):
+                check_goal_spaces(observation_space)
+                return
             raise ValueError(
                 f"DVPMC does not support the Dict observation space {observation_space} without HerReplayBuffer: "
-                "supported are flat Box observations (goal-based Dict observations will need HerReplayBuffer)."
+                "supported are flat Box observations, and goal-based Dict observations (keys observation, "
+                "achieved_goal, desired_goal) with replay_buffer_class=HerReplayBuffer."
             )
         if not isinstance(observation_space, spaces.Box):
             raise ValueError(
@@ -284,6 +298,18 @@ class DVPMC(OffPolicyAlgorithm):
             )
         )
         super()._setup_model()
+        self._attach_goal_reward()
+
+    def _attach_goal_reward(self) -> None:
+        # The planner's rewards of imagined goals come from the env, which is never saved with the model.
+        if self.policy.goal_based and self.env is not None:
+            self.policy.goal_reward = GoalReward(
+                self.env, self._vec_normalize_env, self.policy.goal_obs_dim, self.policy.goal_dim
+            )
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        super().set_env(env, force_reset=force_reset)
+        self._attach_goal_reward()
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer", "policy.model_optimizer"], []
@@ -310,13 +336,17 @@ class DVPMC(OffPolicyAlgorithm):
         infos: list[dict[str, Any]],
     ) -> None:
         # Non-finite data would poison every model fitted on the buffer: refuse them at the door.
+        def finite(obs: Any) -> bool:
+            values = obs.values() if isinstance(obs, dict) else [obs]
+            return all(np.all(np.isfinite(np.asarray(value, dtype=np.float64))) for value in values)
+
         if not np.all(np.isfinite(reward)):
             raise ValueError(f"The environment returned a non-finite reward {reward} at timestep {self.num_timesteps}.")
-        if not np.all(np.isfinite(np.asarray(new_obs, dtype=np.float64))):
+        if not finite(new_obs):
             raise ValueError(f"The environment returned a non-finite observation at timestep {self.num_timesteps}.")
         for info in infos:
             terminal = info.get("terminal_observation")
-            if terminal is not None and not np.all(np.isfinite(np.asarray(terminal, dtype=np.float64))):
+            if terminal is not None and not finite(terminal):
                 raise ValueError(
                     f"The environment returned a non-finite terminal observation at timestep {self.num_timesteps}."
                 )
@@ -356,8 +386,10 @@ class DVPMC(OffPolicyAlgorithm):
 
         obs, actions, next_obs = data["obs"], data["actions"], data["next_obs"]
         rewards, terminated = data["rewards"], data["terminated"]
-        policy.dynamics.obs_normalizer.set_from_data(obs[train_idx])
-        policy.dynamics.delta_normalizer.set_from_data(next_obs[train_idx] - obs[train_idx])
+        policy.dynamics.set_normalizers(obs[train_idx], next_obs[train_idx])
+        for value_model in (policy.value, policy.value_target):
+            if value_model.obs_normalizer is not None:
+                value_model.obs_normalizer.set_from_data(obs[train_idx])
         if policy.reward_model is not None:
             policy.reward_model.obs_normalizer.set_from_data(obs[train_idx])
             policy.reward_model.reward_normalizer.set_from_data(rewards[train_idx])
@@ -442,7 +474,10 @@ class DVPMC(OffPolicyAlgorithm):
         losses = []
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
-            obs, next_obs = data.observations.float(), data.next_observations.float()
+            if isinstance(data.observations, dict):  # goal-based: relabelled by HerReplayBuffer
+                obs, next_obs = flatten_goal_obs(data.observations), flatten_goal_obs(data.next_observations)
+            else:
+                obs, next_obs = data.observations.float(), data.next_observations.float()
             with th.no_grad():
                 target = data.rewards.flatten() + (1.0 - data.dones.flatten()) * self.gamma * value_target(next_obs)
             loss = F.mse_loss(value(obs), target)

@@ -9,6 +9,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
+from sb3_dvpmc.common.goals import check_goal_spaces, flatten_goal_obs, goal_dims
 from sb3_dvpmc.common.models import PredictiveModel, RewardModel, TerminationModel, ValueModel
 from sb3_dvpmc.common.planners import BasePlanner, make_planner
 from sb3_dvpmc.common.scoring import OBJECTIVES, TrajectoryScorer, TransitionFn
@@ -20,10 +21,17 @@ class DVPMCPolicy(BasePolicy):
     termination models, and a sampling planner that picks every action by scoring imagined
     trajectories (seed 000, Algorithm 1 line 11).
 
+    With a goal-based Dict observation space (``observation``, ``achieved_goal``, ``desired_goal``,
+    seed 000 Algorithm 1 with the flag g set) the models work on the flat layout
+    ``[observation, achieved_goal, desired_goal]``: the predictive model predicts the next observation
+    and achieved goal and holds the desired goal fixed, the value model is V(s, g) on the standardised
+    layout, and imagined rewards come from the env's ``compute_reward`` (:attr:`goal_reward`, attached
+    by the algorithm) instead of a learned reward model.
+
     ``predict()`` plans; with ``deterministic=True`` the planner's random numbers come from a
     generator reseeded with ``planner_seed`` at every call, so a model and its saved copy act alike.
 
-    :param observation_space: Observation space (a flat ``Box``).
+    :param observation_space: Observation space (a flat ``Box`` or a goal-based ``Dict``).
     :param action_space: Action space (a ``Box``).
     :param lr_schedule: Learning-rate schedule of the value model.
     :param gamma: Discount factor used to score trajectories.
@@ -84,7 +92,21 @@ class DVPMCPolicy(BasePolicy):
         )
         if objective not in OBJECTIVES:
             raise ValueError(f"Unknown objective={objective!r}; supported objectives: {list(OBJECTIVES)}")
-        assert isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)
+        assert isinstance(action_space, spaces.Box)
+        # The seed's flag g: the algorithm only lets goal-based Dict spaces through with HerReplayBuffer.
+        self.goal_based = isinstance(observation_space, spaces.Dict)
+        fixed_dim = 0
+        if self.goal_based:
+            assert isinstance(observation_space, spaces.Dict)
+            check_goal_spaces(observation_space)
+            self.goal_obs_dim, self.goal_dim = goal_dims(observation_space)
+            obs_dim = self.goal_obs_dim + 2 * self.goal_dim
+            fixed_dim = self.goal_dim
+        else:
+            assert isinstance(observation_space, spaces.Box)
+            obs_dim = int(np.prod(observation_space.shape))
+        #: The env's reward of imagined goals, ``(obs, action, next_obs) -> (batch,)``; set by the algorithm.
+        self.goal_reward: TransitionFn | None = None
         self.gamma = gamma
         self.objective = objective
         self.planner_name = planner
@@ -101,20 +123,21 @@ class DVPMCPolicy(BasePolicy):
         self.learn_termination = learn_termination
         self.planner_seed = planner_seed
 
-        obs_dim = int(np.prod(observation_space.shape))
         action_dim = int(np.prod(action_space.shape))
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.planner: BasePlanner = make_planner(planner, action_dim, **self.planner_kwargs)
         self._action_low = th.as_tensor(action_space.low, dtype=th.float32)
         self._action_high = th.as_tensor(action_space.high, dtype=th.float32)
 
-        self.dynamics = PredictiveModel(obs_dim, action_dim, self.dynamics_net_arch, activation_fn, batch_norm)
-        self.value = ValueModel(obs_dim, self.value_net_arch, activation_fn)
-        self.value_target = ValueModel(obs_dim, self.value_net_arch, activation_fn)
+        self.dynamics = PredictiveModel(obs_dim, action_dim, self.dynamics_net_arch, activation_fn, batch_norm, fixed_dim)
+        self.value = ValueModel(obs_dim, self.value_net_arch, activation_fn, normalize_input=self.goal_based)
+        self.value_target = ValueModel(obs_dim, self.value_net_arch, activation_fn, normalize_input=self.goal_based)
         self.value_target.load_state_dict(self.value.state_dict())
         self.value_target.requires_grad_(False)
         self.reward_model = (
-            RewardModel(obs_dim, action_dim, self.reward_net_arch, activation_fn) if reward_fn is None else None
+            RewardModel(obs_dim, action_dim, self.reward_net_arch, activation_fn)
+            if reward_fn is None and not self.goal_based
+            else None
         )
         self.termination_model = (
             TerminationModel(obs_dim, self.termination_net_arch, activation_fn)
@@ -170,7 +193,15 @@ class DVPMCPolicy(BasePolicy):
 
     def make_scorer(self) -> TrajectoryScorer:
         """The trajectory scorer for the current models and settings."""
-        if self.reward_fn is not None:
+        reward_fn: TransitionFn | None
+        if self.goal_based:
+            reward_fn = self.goal_reward
+            if reward_fn is None and self.objective == "reward_value":
+                raise ValueError(
+                    "Goal-based DVPMC scores imagined goals with the env's compute_reward, but it has no env: "
+                    "pass env= to DVPMC.load() or call set_env(), or use objective='value'."
+                )
+        elif self.reward_fn is not None:
             user_reward = self.reward_fn
 
             def reward_fn(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -207,8 +238,11 @@ class DVPMCPolicy(BasePolicy):
         return self._predict(obs, deterministic=deterministic)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        assert isinstance(observation, th.Tensor)
-        obs = observation.float().reshape(observation.shape[0], -1)
+        if isinstance(observation, dict):
+            obs = flatten_goal_obs(observation)
+        else:
+            assert isinstance(observation, th.Tensor)
+            obs = observation.float().reshape(observation.shape[0], -1)
         return self.plan(obs, deterministic=deterministic)
 
     def predict(
@@ -222,7 +256,8 @@ class DVPMCPolicy(BasePolicy):
         Plan an action (see SB3's ``BasePolicy.predict``); ``episode_start`` drops the warm start of
         the envs whose episode begins.
         """
-        if not isinstance(observation, dict) and not np.all(np.isfinite(np.asarray(observation, dtype=np.float64))):
+        values = list(observation.values()) if isinstance(observation, dict) else [observation]
+        if not all(np.all(np.isfinite(np.asarray(value, dtype=np.float64))) for value in values):
             raise ValueError("predict() got a non-finite observation (NaN or inf); DVPMC plans only from finite states.")
         if episode_start is not None:
             starts = np.asarray(episode_start).reshape(-1)
@@ -232,3 +267,4 @@ class DVPMCPolicy(BasePolicy):
 
 
 MlpPolicy = DVPMCPolicy
+MultiInputPolicy = DVPMCPolicy
