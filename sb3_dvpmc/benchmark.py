@@ -5,6 +5,14 @@ Example::
     python -m sb3_dvpmc.benchmark --env InvertedPendulum-v5 --algos dvpmc sac td3 --seeds 5 \
         --budget 6000 --threshold 1000 --out benchmarks/InvertedPendulum-v5
 
+Goal-based envs (Dict observations with a ``desired_goal``, e.g. gymnasium-robotics' FetchReach-v4)
+are detected: every algorithm gets SB3's ``HerReplayBuffer`` (future strategy, 4 goals), SAC gets
+RL Zoo's FetchReach settings, and the metric is the success rate (``info["is_success"]`` at the end
+of each evaluation episode), so ``--threshold`` is a success rate there (e.g. 0.95)::
+
+    python -m sb3_dvpmc.benchmark --env FetchReach-v4 --algos dvpmc sac --seeds 5 --budget 4000 \
+        --eval-episodes 20 --threshold 0.95 --workers 1
+
 Every run (algo, seed) is a separate process with one torch thread; several benchmark commands may
 share one output folder (each run is claimed by one process), so workers can be added while it runs.
 Every ``--eval-freq`` env steps the agent is evaluated on ``--eval-episodes`` deterministic episodes,
@@ -30,6 +38,7 @@ from typing import Any
 import numpy as np
 
 RUN_FIELDS = ["algo", "seed", "timesteps", "mean_return", "std_return", "train_wall_s", "eval_wall_s"]
+GOAL_RUN_FIELDS = [*RUN_FIELDS, "success_rate"]
 SUMMARY_FIELDS = [
     "algo",
     "seed",
@@ -39,7 +48,27 @@ SUMMARY_FIELDS = [
     "train_wall_s",
     "act_ms_batch1",
     "act_ms_batch8",
+    "final_success_rate",
 ]
+
+#: HER settings of every algorithm on goal-based envs (RL Zoo's for FetchReach).
+HER_KWARGS: dict[str, Any] = {"n_sampled_goal": 4, "goal_selection_strategy": "future"}
+#: RL Zoo's SAC + HER hyperparameters for FetchReach (rl_zoo3 hyperparams/sac.yml, ``FetchReach-v1``);
+#: ``normalize`` wraps the training env in ``VecNormalize`` as the Zoo's ``normalize: True`` does.
+GOAL_ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
+    "sac": {
+        "buffer_size": 1_000_000,
+        "ent_coef": "auto",
+        "batch_size": 256,
+        "gamma": 0.95,
+        "learning_rate": 1e-3,
+        "learning_starts": 1000,
+        "policy_kwargs": {"net_arch": [64, 64]},
+        "normalize": True,
+    },
+    "td3": {},
+    "dvpmc": {},
+}
 
 
 @dataclass
@@ -56,6 +85,22 @@ class RunConfig:
     algo_kwargs: dict[str, Any]
 
 
+def is_goal_env(env_id: str) -> bool:
+    """Whether ``env_id`` is goal-based (Dict observations with a ``desired_goal``); registers gymnasium-robotics."""
+    import gymnasium as gym
+
+    try:
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+    except ImportError:
+        pass
+    env = gym.make(env_id)
+    space = env.observation_space
+    env.close()
+    return isinstance(space, gym.spaces.Dict) and "desired_goal" in space.spaces
+
+
 def make_algo(algo: str, env_id: str, seed: int, algo_kwargs: dict[str, Any]) -> Any:
     """Build an algorithm with its defaults (SB3 defaults for SAC and TD3) plus ``algo_kwargs``."""
     from stable_baselines3 import SAC, TD3
@@ -65,7 +110,59 @@ def make_algo(algo: str, env_id: str, seed: int, algo_kwargs: dict[str, Any]) ->
     classes = {"dvpmc": DVPMC, "sac": SAC, "td3": TD3}
     if algo not in classes:
         raise ValueError(f"Unknown algo={algo!r}; supported: {sorted(classes)}")
+    if is_goal_env(env_id):
+        return make_goal_algo(classes[algo], algo, env_id, seed, algo_kwargs)
     return classes[algo]("MlpPolicy", env_id, seed=seed, verbose=0, **algo_kwargs)
+
+
+def make_goal_algo(algo_class: type, algo: str, env_id: str, seed: int, algo_kwargs: dict[str, Any]) -> Any:
+    """
+    An algorithm with ``HerReplayBuffer`` on a goal-based env: :data:`GOAL_ALGO_DEFAULTS` updated by
+    ``algo_kwargs``; the key ``normalize`` (bool) wraps the training env in ``VecNormalize``.
+    """
+    from stable_baselines3 import HerReplayBuffer
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    kwargs = {**GOAL_ALGO_DEFAULTS[algo], **algo_kwargs}
+    normalize = bool(kwargs.pop("normalize", False))
+    env = make_vec_env(env_id, n_envs=1, seed=seed)
+    if normalize:
+        env = VecNormalize(env, gamma=kwargs.get("gamma", 0.99))
+    kwargs.setdefault("replay_buffer_class", HerReplayBuffer)
+    kwargs.setdefault("replay_buffer_kwargs", dict(HER_KWARGS))
+    return algo_class("MultiInputPolicy", env, seed=seed, verbose=0, **kwargs)
+
+
+def make_eval_env(env_id: str, n_envs: int, seed: int, model: Any) -> Any:
+    """Evaluation VecEnv; a ``VecNormalize`` (frozen, raw rewards) when the model trains on one."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    eval_env = make_vec_env(env_id, n_envs=n_envs, seed=seed)
+    if model.get_vec_normalize_env() is not None:
+        eval_env = VecNormalize(eval_env, training=False, norm_reward=False)
+    return eval_env
+
+
+def evaluate_success(model: Any, eval_env: Any, n_episodes: int) -> tuple[list[float], float]:
+    """Deterministic episode returns and the fraction of episodes whose final info has ``is_success``."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import sync_envs_normalization
+
+    if model.get_vec_normalize_env() is not None:
+        sync_envs_normalization(model.get_env(), eval_env)
+    successes: list[float] = []
+
+    def on_step(locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+        if locals_["done"]:
+            successes.append(float(locals_["info"].get("is_success", 0.0)))
+
+    returns, _ = evaluate_policy(
+        model, eval_env, n_eval_episodes=n_episodes, deterministic=True, return_episode_rewards=True, callback=on_step
+    )
+    assert isinstance(returns, list)
+    return [float(r) for r in returns], float(np.mean(successes)) if successes else float("nan")
 
 
 def action_latency_ms(model: Any, env_id: str, n_envs: int, n_calls: int = 50) -> float:
@@ -107,7 +204,6 @@ def run_one(cfg: RunConfig) -> str:
 
     th.set_num_threads(1)
     from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.evaluation import evaluate_policy
 
     runs_dir = os.path.join(cfg.out_dir, "runs")
@@ -117,7 +213,8 @@ def run_one(cfg: RunConfig) -> str:
     if os.path.exists(path) or not _claim(path + ".claim"):
         return path  # finished already, or being run by another benchmark process on the same folder
     model = make_algo(cfg.algo, cfg.env_id, cfg.seed, cfg.algo_kwargs)
-    eval_env = make_vec_env(cfg.env_id, n_envs=cfg.eval_episodes, seed=10_000 + cfg.seed)
+    goal_env = is_goal_env(cfg.env_id)
+    eval_env = make_eval_env(cfg.env_id, cfg.eval_episodes, 10_000 + cfg.seed, model)
 
     class PeriodicEval(BaseCallback):
         def __init__(self) -> None:
@@ -130,9 +227,13 @@ def run_one(cfg: RunConfig) -> str:
             if self.num_timesteps >= self.next_eval:
                 self.next_eval += cfg.eval_freq
                 t0 = time.perf_counter()
-                returns, _ = evaluate_policy(
-                    self.model, eval_env, n_eval_episodes=cfg.eval_episodes, deterministic=True, return_episode_rewards=True
-                )
+                returns: Any
+                if goal_env:
+                    returns, success_rate = evaluate_success(self.model, eval_env, cfg.eval_episodes)
+                else:
+                    returns, _ = evaluate_policy(
+                        self.model, eval_env, cfg.eval_episodes, deterministic=True, return_episode_rewards=True
+                    )
                 eval_wall = time.perf_counter() - t0
                 self.eval_time += eval_wall
                 row = {
@@ -144,8 +245,10 @@ def run_one(cfg: RunConfig) -> str:
                     "train_wall_s": time.perf_counter() - self.start - self.eval_time,
                     "eval_wall_s": eval_wall,
                 }
+                if goal_env:
+                    row["success_rate"] = success_rate
                 with open(tmp_path, "a", newline="") as f:
-                    writer = csv.DictWriter(f, fieldnames=RUN_FIELDS)
+                    writer = csv.DictWriter(f, fieldnames=GOAL_RUN_FIELDS if goal_env else RUN_FIELDS)
                     if f.tell() == 0:
                         writer.writeheader()
                     writer.writerow(row)
@@ -199,19 +302,30 @@ def read_runs(out_dir: str) -> dict[tuple[str, int], list[dict[str, float]]]:
 
 
 def summarize_run(rows: list[dict[str, float]], threshold: float | None) -> dict[str, float]:
-    """Steps and training wall-clock to the first evaluation at or above ``threshold`` (inf if never)."""
+    """
+    Steps and training wall-clock to the first evaluation at or above ``threshold`` (inf if never);
+    the metric is the success rate for goal-based runs and the mean return otherwise.
+    """
+    metric = _metric(rows)
     steps, wall = float("inf"), float("inf")
     if threshold is not None:
         for row in rows:
-            if row["mean_return"] >= threshold:
+            if row[metric] >= threshold:
                 steps, wall = row["timesteps"], row["train_wall_s"]
                 break
-    return {
+    summary = {
         "steps_to_threshold": steps,
         "train_wall_to_threshold_s": wall,
         "final_return": rows[-1]["mean_return"],
         "train_wall_s": rows[-1]["train_wall_s"],
     }
+    if metric == "success_rate":
+        summary["final_success_rate"] = rows[-1]["success_rate"]
+    return summary
+
+
+def _metric(rows: Sequence[dict[str, float]]) -> str:
+    return "success_rate" if rows and "success_rate" in rows[0] else "mean_return"
 
 
 def _median_range(values: Sequence[float], fmt: str = "{:.0f}") -> str:
@@ -240,10 +354,12 @@ def summarize(out_dir: str, threshold: float | None, algos: Sequence[str]) -> st
         writer.writeheader()
         writer.writerows(rows)
 
+    goal = any("final_success_rate" in r for r in rows)  # goal-based runs: one more column
     lines = [
         "| algo | seeds | reached | steps to threshold, median [range] | train wall-clock to threshold (s) "
-        "| final return, median [range] | train wall-clock (s) | ms per predict call, 1 env | ms per predict call, 8 envs |",
-        "|---|---|---|---|---|---|---|---|---|",
+        + ("| final success rate, median [range] " if goal else "")
+        + "| final return, median [range] | train wall-clock (s) | ms per predict call, 1 env | ms per predict call, 8 envs |",
+        "|---|---|---|---|---|---|---|---|---|" + ("---|" if goal else ""),
     ]
     ordered = [a for a in algos if any(r["algo"] == a for r in rows)] + sorted({r["algo"] for r in rows} - set(algos))
     for algo in ordered:
@@ -253,7 +369,8 @@ def summarize(out_dir: str, threshold: float | None, algos: Sequence[str]) -> st
             f"| {algo} | {len(sub)} | {reached}/{len(sub)} "
             f"| {_median_range([r['steps_to_threshold'] for r in sub])} "
             f"| {_median_range([r['train_wall_to_threshold_s'] for r in sub])} "
-            f"| {_median_range([r['final_return'] for r in sub], '{:.1f}')} "
+            + (f"| {_median_range([r.get('final_success_rate', float('nan')) for r in sub], '{:.2f}')} " if goal else "")
+            + f"| {_median_range([r['final_return'] for r in sub], '{:.1f}')} "
             f"| {_median_range([r['train_wall_s'] for r in sub])} "
             f"| {_median_range([r.get('act_ms_batch1', float('nan')) for r in sub], '{:.2f}')} "
             f"| {_median_range([r.get('act_ms_batch8', float('nan')) for r in sub], '{:.2f}')} |"
@@ -273,17 +390,19 @@ def plot(out_dir: str, env_id: str, threshold: float | None, algos: Sequence[str
 
     runs = read_runs(out_dir)
     fig, ax = plt.subplots(figsize=(7, 4.5))
+    metric = _metric(next(iter(runs.values()), []))
     for algo in sorted({a for a, _ in runs}, key=lambda a: (a not in algos, a)):
         curves = [run for (a, _), run in runs.items() if a == algo]
         length = min(len(c) for c in curves)
         steps = np.array([row["timesteps"] for row in curves[0][:length]])
-        values = np.array([[row["mean_return"] for row in c[:length]] for c in curves])
+        values = np.array([[row[metric] for row in c[:length]] for c in curves])
         ax.plot(steps, np.median(values, axis=0), label=f"{algo} (median of {len(curves)} seeds)")
         ax.fill_between(steps, values.min(axis=0), values.max(axis=0), alpha=0.2)
     if threshold is not None:
         ax.axhline(threshold, color="gray", linestyle="--", linewidth=1, label=f"threshold {threshold:g}")
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("mean evaluation return (deterministic)")
+    success = metric == "success_rate"
+    ax.set_ylabel("success rate (deterministic evaluation)" if success else "mean evaluation return (deterministic)")
     ax.set_title(f"{env_id}: median over seeds, band from min to max")
     ax.legend(loc="best")
     ax.grid(alpha=0.3)
@@ -302,7 +421,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--budget", type=int, default=10_000, help="env steps per run (same for all algos)")
     parser.add_argument("--eval-freq", type=int, default=500)
     parser.add_argument("--eval-episodes", type=int, default=5)
-    parser.add_argument("--threshold", type=float, default=None, help="return that counts as solved")
+    parser.add_argument(
+        "--threshold", type=float, default=None, help="return that counts as solved (success rate on goal-based envs)"
+    )
     parser.add_argument("--workers", type=int, default=2, help="parallel processes")
     parser.add_argument("--out", default=None, help="output folder (default benchmarks/<env>)")
     parser.add_argument(
