@@ -152,9 +152,10 @@ class DVPMC(OffPolicyAlgorithm):
             tau=tau,
             planner_kwargs=dict(planner_kwargs or {}),
         )
-        # Unsupported spaces fail with DVPMC's message, before SB3's own checks (e.g. its advice to use
-        # a MultiInputPolicy for Dict observations, which DVPMC does not have).
-        if env is not None:
+        # Unsupported spaces fail with DVPMC's message, before SB3's own checks. Not when loading
+        # (``_init_setup_model=False``): the saved spaces were checked when the model was built, and
+        # SB3's ``load`` checks the new env against them (the buffer class only arrives afterwards).
+        if env is not None and _init_setup_model:
             env = maybe_make_env(env, verbose)
             self._check_spaces(env.observation_space, env.action_space, replay_buffer_class)
             if is_goal_based(env.observation_space, replay_buffer_class):
