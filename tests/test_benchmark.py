@@ -51,3 +51,25 @@ def test_tiny_benchmark_writes_csv_table_and_plot(tmp_path):
 def test_bad_arguments_are_refused(tmp_path):
     with pytest.raises(SystemExit):
         benchmark.main(["--env", "Pendulum-v1", "--algos", "ppo", "--out", str(tmp_path)])
+
+
+def test_goal_runs_are_judged_by_success_rate():
+    goal_rows = [{**row, "success_rate": s} for row, s in zip(rows([-50.0, -3.0, -2.0]), [0.1, 0.9, 0.95], strict=True)]
+    summary = benchmark.summarize_run(goal_rows, threshold=0.95)
+    assert summary["steps_to_threshold"] == 1500.0  # the returns never reach 0.95: judged by success
+    assert summary["final_success_rate"] == 0.95 and summary["final_return"] == -2.0
+
+
+def test_goal_env_gets_her_and_rl_zoo_sac_settings():
+    from stable_baselines3 import HerReplayBuffer
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    assert benchmark.is_goal_env("FetchReach-v4") and not benchmark.is_goal_env("Pendulum-v1")
+    sac = benchmark.make_algo("sac", "FetchReach-v4", 0, {"buffer_size": 1000})
+    assert isinstance(sac.replay_buffer, HerReplayBuffer) and isinstance(sac.get_env(), VecNormalize)
+    assert sac.replay_buffer.n_sampled_goal == 4 and sac.replay_buffer.goal_selection_strategy.name == "FUTURE"
+    assert (sac.gamma, sac.learning_rate, sac.batch_size, sac.learning_starts) == (0.95, 1e-3, 256, 1000)
+    assert sac.policy.net_arch == [64, 64]
+    dvpmc = benchmark.make_algo("dvpmc", "FetchReach-v4", 0, {"buffer_size": 1000})
+    assert isinstance(dvpmc.replay_buffer, HerReplayBuffer) and dvpmc.policy.goal_based
+    assert dvpmc.get_vec_normalize_env() is None
