@@ -53,8 +53,9 @@ SUMMARY_FIELDS = [
 
 #: HER settings of every algorithm on goal-based envs (RL Zoo's for FetchReach).
 HER_KWARGS: dict[str, Any] = {"n_sampled_goal": 4, "goal_selection_strategy": "future"}
-#: RL Zoo's SAC + HER hyperparameters for FetchReach (rl_zoo3 hyperparams/sac.yml, ``FetchReach-v1``);
-#: ``normalize`` wraps the training env in ``VecNormalize`` as the Zoo's ``normalize: True`` does.
+#: RL Zoo's SAC + HER hyperparameters for FetchReach (rl_zoo3 hyperparams/sac.yml, ``FetchReach-v1``),
+#: with observation normalisation: ``normalize`` holds ``VecNormalize`` keyword arguments (the Zoo's
+#: ``normalize: True`` would normalise rewards too; with them SAC stayed near 0 success in 4k steps).
 GOAL_ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
     "sac": {
         "buffer_size": 1_000_000,
@@ -64,7 +65,7 @@ GOAL_ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
         "learning_rate": 1e-3,
         "learning_starts": 1000,
         "policy_kwargs": {"net_arch": [64, 64]},
-        "normalize": True,
+        "normalize": {"norm_obs": True, "norm_reward": False},
     },
     "td3": {},
     "dvpmc": {},
@@ -118,17 +119,18 @@ def make_algo(algo: str, env_id: str, seed: int, algo_kwargs: dict[str, Any]) ->
 def make_goal_algo(algo_class: type, algo: str, env_id: str, seed: int, algo_kwargs: dict[str, Any]) -> Any:
     """
     An algorithm with ``HerReplayBuffer`` on a goal-based env: :data:`GOAL_ALGO_DEFAULTS` updated by
-    ``algo_kwargs``; the key ``normalize`` (bool) wraps the training env in ``VecNormalize``.
+    ``algo_kwargs``; the key ``normalize`` (``True`` or ``VecNormalize`` keyword arguments) wraps the
+    training env in ``VecNormalize``.
     """
     from stable_baselines3 import HerReplayBuffer
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
     kwargs = {**GOAL_ALGO_DEFAULTS[algo], **algo_kwargs}
-    normalize = bool(kwargs.pop("normalize", False))
+    normalize = kwargs.pop("normalize", False)
     env = make_vec_env(env_id, n_envs=1, seed=seed)
     if normalize:
-        env = VecNormalize(env, gamma=kwargs.get("gamma", 0.99))
+        env = VecNormalize(env, gamma=kwargs.get("gamma", 0.99), **(normalize if isinstance(normalize, dict) else {}))
     kwargs.setdefault("replay_buffer_class", HerReplayBuffer)
     kwargs.setdefault("replay_buffer_kwargs", dict(HER_KWARGS))
     return algo_class("MultiInputPolicy", env, seed=seed, verbose=0, **kwargs)

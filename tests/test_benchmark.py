@@ -70,6 +70,7 @@ def test_goal_env_gets_her_and_rl_zoo_sac_settings():
     assert sac.replay_buffer.n_sampled_goal == 4 and sac.replay_buffer.goal_selection_strategy.name == "FUTURE"
     assert (sac.gamma, sac.learning_rate, sac.batch_size, sac.learning_starts) == (0.95, 1e-3, 256, 1000)
     assert sac.policy.net_arch == [64, 64]
+    assert sac.get_env().norm_obs and not sac.get_env().norm_reward
     dvpmc = benchmark.make_algo("dvpmc", "FetchReach-v4", 0, {"buffer_size": 1000})
     assert isinstance(dvpmc.replay_buffer, HerReplayBuffer) and dvpmc.policy.goal_based
     assert dvpmc.get_vec_normalize_env() is None
