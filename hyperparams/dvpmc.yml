@@ -18,3 +18,16 @@ Pendulum-v1:
   n_timesteps: !!float 8e3
   learning_starts: 500
   horizon: 10
+
+# Goal-based (sparse reward) with SB3's HerReplayBuffer. Success rate >= 0.95 over 20 deterministic
+# episodes at 1,000 env steps on 5/5 seeds (median 1,000; SAC + HER with RL Zoo's settings: 2,500),
+# but not stable afterwards (final success rate median 0.90 at 4,000 steps; SAC 1.00):
+# python -m sb3_dvpmc.benchmark --env FetchReach-v4 --algos dvpmc sac --seeds 5 \
+#     --budget 4000 --eval-freq 500 --eval-episodes 20 --threshold 0.95 --workers 1
+FetchReach-v4:
+  policy: 'MultiInputPolicy'
+  n_timesteps: !!float 4e3
+  learning_starts: 500
+  horizon: 10
+  replay_buffer_class: HerReplayBuffer
+  replay_buffer_kwargs: "dict(goal_selection_strategy='future', n_sampled_goal=4)"
