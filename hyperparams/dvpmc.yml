@@ -19,15 +19,17 @@ Pendulum-v1:
   learning_starts: 500
   horizon: 10
 
-# Goal-based (sparse reward) with SB3's HerReplayBuffer. Success rate >= 0.95 over 20 deterministic
-# episodes at 1,000 env steps on 5/5 seeds (median 1,000; SAC + HER with RL Zoo's settings: 2,500),
-# but not stable afterwards (final success rate median 0.90 at 4,000 steps; SAC 1.00):
-# python -m sb3_dvpmc.benchmark --env FetchReach-v4 --algos dvpmc sac --seeds 5 \
-#     --budget 4000 --eval-freq 500 --eval-episodes 20 --threshold 0.95 --workers 1
+# Goal-based (sparse reward) with SB3's HerReplayBuffer, gamma 0.95 as in RL Zoo's HER settings.
+# Success rate >= 0.95 over 20 deterministic episodes at 1,000 env steps on 5/5 seeds (median 1,000;
+# SAC + HER with RL Zoo's settings: 2,500); final success rate at 4,000 steps median 1.00 [0.95-1.00]
+# (with DVPMC's default gamma 0.99: also 1,000 steps, but final median 0.90 [0.80-1.00]):
+# python -m sb3_dvpmc.benchmark --env FetchReach-v4 --algos dvpmc --seeds 5 --budget 4000 \
+#     --eval-freq 500 --eval-episodes 20 --threshold 0.95 --workers 1 --algo-kwargs '{"dvpmc": {"gamma": 0.95}}'
 FetchReach-v4:
   policy: 'MultiInputPolicy'
   n_timesteps: !!float 4e3
   learning_starts: 500
   horizon: 10
+  gamma: 0.95
   replay_buffer_class: HerReplayBuffer
   replay_buffer_kwargs: "dict(goal_selection_strategy='future', n_sampled_goal=4)"
