@@ -201,6 +201,14 @@ def register() -> None:
         rl_zoo3.utils.ALGOS[name] = entry.algo_class
         samplers[name] = entry.sampler
         converters[name] = entry.converter
+    # The goal-based benchmark envs (FetchReach-v4, ...) without `--gym-packages gymnasium_robotics`.
+    try:
+        import gymnasium as gym
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+    except ImportError:
+        pass
 
 
 # ----------------------------------------------------------------------------- hyperparameter files

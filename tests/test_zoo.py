@@ -347,6 +347,19 @@ def make_manager(tmp_path: Path, algo: str, env_id: str, **kwargs: Any) -> zoo.E
     return zoo.ExperimentManager(argparse.Namespace(), algo, env_id, str(tmp_path / "logs"), eval_freq=-1, **kwargs)
 
 
+def assert_configured(actual: Any, value: Any, key: str) -> None:
+    """``actual`` (a model attribute) is what the yml ``value`` asks for, in the forms the Zoo converts it to."""
+    if isinstance(actual, type):  # a class named in the file (replay_buffer_class, base_algo)
+        assert actual.__name__.lower() == str(value).lower(), key
+    elif isinstance(value, str) and value.startswith("dict("):  # the Zoo evaluates dict(...) strings
+        expected = eval(value)
+        assert {k: actual[k] for k in expected} == expected, key  # SB3 may add its own keys (use_sde)
+    elif callable(actual):  # the Zoo wraps learning rates into schedules
+        assert actual(1.0) == value, key
+    else:
+        assert actual == value, key
+
+
 @pytest.mark.parametrize(("algo", "env_id"), _entries())
 def test_every_entry_builds_its_model(algo: str, env_id: str, tmp_path: Path) -> None:
     manager = make_manager(tmp_path, algo, env_id)
@@ -361,13 +374,8 @@ def test_every_entry_builds_its_model(algo: str, env_id: str, tmp_path: Path) ->
     for key, value in entry.items():
         if key in zoo.ZOO_KEYS or key == "policy":
             continue
-        if key == "base_algo":  # MPCMFRL resolves the name to the class
-            assert model.base_algo.__name__.lower() == value
-        elif key in getattr(model, "base_kwargs", {}):  # forwarded by MPCMFRL to its base learner
-            actual = getattr(model.base, key)
-            assert (actual(1.0) if callable(actual) else actual) == value, key  # the Zoo wraps learning rates
-        else:
-            assert getattr(model, key) == value, key
+        owner = model.base if key in getattr(model, "base_kwargs", {}) else model  # MPCMFRL forwards these
+        assert_configured(getattr(owner, key), value, key)
     assert manager.n_timesteps == int(entry["n_timesteps"])
 
 
