@@ -25,6 +25,7 @@ from sb3_dvpmc.common.buffer_utils import buffer_transitions
 from sb3_dvpmc.common.goals import GoalReward, check_goal_env, check_goal_spaces, flatten_goal_obs, is_goal_based
 from sb3_dvpmc.common.planners import PLANNERS, make_planner
 from sb3_dvpmc.common.scoring import OBJECTIVES, TransitionFn
+from sb3_dvpmc.common.utils import check_finite_weights
 from sb3_dvpmc.dvpmc.policies import DVPMCPolicy, MlpPolicy, MultiInputPolicy
 
 SelfDVPMC = TypeVar("SelfDVPMC", bound="DVPMC")
@@ -523,7 +524,5 @@ class DVPMC(OffPolicyAlgorithm):
         include: Iterable[str] | None = None,
     ) -> None:
         """Save the model (see SB3's ``save``); refuses to write a file whose weights are not finite."""
-        for name, tensor in self.policy.state_dict().items():
-            if isinstance(tensor, th.Tensor) and tensor.is_floating_point() and not th.isfinite(tensor).all():
-                raise ValueError(f"Refusing to save: the policy tensor {name!r} contains NaN or inf values.")
+        check_finite_weights(self.policy)
         super().save(path, exclude=exclude, include=include)

@@ -24,6 +24,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
 from sb3_dvpmc.common.buffer_utils import buffer_transitions
 from sb3_dvpmc.common.model_fitting import fit_dynamics_and_reward
+from sb3_dvpmc.common.utils import check_finite_weights
 from sb3_dvpmc.mpcmfrl.policies import DynamicsFn, MPCMFRLPolicy, RewardFn, check_lookahead_settings
 
 SelfMPCMFRL = TypeVar("SelfMPCMFRL", bound="MPCMFRL")
@@ -502,9 +503,7 @@ class MPCMFRL(BaseAlgorithm):
         include: Iterable[str] | None = None,
     ) -> None:
         """Save the base learner, the models and the settings in one file (see SB3's ``save``)."""
-        for name, tensor in self.policy.state_dict().items():
-            if isinstance(tensor, th.Tensor) and tensor.is_floating_point() and not th.isfinite(tensor).all():
-                raise ValueError(f"Refusing to save: the policy tensor {name!r} contains NaN or inf values.")
+        check_finite_weights(self.policy)
         self._base_progress = {key: getattr(self.base, key) for key in _BASE_PROGRESS if hasattr(self.base, key)}
         super().save(path, exclude=exclude, include=include)
 
