@@ -527,7 +527,8 @@ def plot(out_dir: str, env_id: str, threshold: float | None, algos: Sequence[str
         ax.axhline(threshold, color="gray", linestyle="--", linewidth=1, label=f"threshold {threshold:g}")
     ax.set_xlabel("environment steps")
     success = metric == "success_rate"
-    ax.set_ylabel("success rate (deterministic evaluation)" if success else "mean evaluation return (deterministic)")
+    # Deterministic evaluations, except rows that sample the policy on purpose (MF(S)).
+    ax.set_ylabel("success rate (deterministic evaluation)" if success else "mean evaluation return")
     ax.set_title(f"{env_id}: median over seeds, band from min to max")
     ax.legend(loc="best")
     ax.grid(alpha=0.3)
