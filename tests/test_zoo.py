@@ -56,17 +56,8 @@ TINY_PARAMS: dict[str, list[str]] = {
     ],
 }
 
-#: The algorithms the Zoo commands are tested with: the registered ones, plus MPCMFRL as a visible skip.
-CLI_ALGOS = [
-    pytest.param(
-        name,
-        marks=pytest.mark.skipif(
-            name not in zoo.ZOO_ALGORITHMS or not (REPO_ROOT / "hyperparams" / f"{name}.yml").is_file(),
-            reason=f"{name} is not in this package yet (no sb3_dvpmc.{name.upper()} or no hyperparams/{name}.yml)",
-        ),
-    )
-    for name in sorted(set(zoo.ZOO_ALGORITHMS) | {"mpcmfrl"})
-]
+#: The algorithms the Zoo commands are tested with: all of ours.
+CLI_ALGOS = sorted(zoo.ZOO_ALGORITHMS)
 
 
 def run_module(module: str, *args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -304,8 +295,6 @@ def test_mpcmfrl_sampler_conversion() -> None:
         "gamma": pytest.approx(0.99),
         "gae_lambda": pytest.approx(0.95),
     }
-    if not hasattr(sb3_dvpmc, "MPCMFRL"):
-        pytest.skip("sb3_dvpmc.MPCMFRL does not exist yet: constructing it with the sampled values is skipped")
     sb3_dvpmc.MPCMFRL("MlpPolicy", ENV_ID, **hyperparams)
 
 
@@ -546,3 +535,11 @@ def test_zoo_training_with_the_tuned_entry_balances_the_pendulum(tmp_path: Path)
     evaluations = np.load(tmp_path / "logs" / "dvpmc" / f"{ENV_ID}_1" / "evaluations.npz")
     assert list(evaluations["timesteps"]) == [6000]
     assert evaluations["results"][-1].mean() >= 900.0
+
+
+def test_both_of_our_algorithms_are_registered_next_to_the_zoos() -> None:
+    zoo.register()
+    assert set(zoo.ZOO_ALGORITHMS) == {"dvpmc", "mpcmfrl"}
+    assert rl_zoo3.ALGOS["dvpmc"] is sb3_dvpmc.DVPMC and rl_zoo3.ALGOS["mpcmfrl"] is sb3_dvpmc.MPCMFRL
+    assert {"dvpmc", "mpcmfrl"} <= set(rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER)
+    assert "sac" in rl_zoo3.ALGOS  # the Zoo's own are still there
