@@ -431,7 +431,12 @@ def _median_range(values: Sequence[float], fmt: str = "{:.0f}") -> str:
 
 
 def return_at(rows: list[dict[str, float]], step: int) -> float:
-    """Mean evaluation return of the last evaluation at or before ``step`` (NaN if none)."""
+    """
+    Mean evaluation return of the last evaluation at or before ``step``; NaN if there is none or
+    the run has not got as far as ``step`` (a partial run does not count at later checkpoints).
+    """
+    if not rows or rows[-1]["timesteps"] < step:
+        return float("nan")
     before = [row["mean_return"] for row in rows if row["timesteps"] <= step]
     return before[-1] if before else float("nan")
 

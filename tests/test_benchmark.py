@@ -59,6 +59,7 @@ def test_return_at_takes_the_last_evaluation_at_or_before_the_step():
     assert benchmark.return_at(run, 250) == 2.0
     assert benchmark.return_at(run, 300) == 3.0
     assert math.isnan(benchmark.return_at(run, 50))
+    assert math.isnan(benchmark.return_at(run, 400))  # the run never got that far
 
 
 def test_mpcmfrl_run_evaluates_every_ablation_on_one_training_run(tmp_path):
