@@ -33,10 +33,10 @@ Swimmer-v5:
   n_timesteps: !!float 3e5
   gamma: 0.9999
 
-# At 500k steps, seed 0, 10 episodes: lookahead 4,456 against MF(D) 4,108 (x1.08); at 100k, 2 seeds:
-# 2,059 against 1,337 (x1.54):
-# python -m sb3_dvpmc.benchmark --env HalfCheetah-v5 --algos mpcmfrl --seeds 1 \
-#     --budget 500000 --eval-freq 50000 --eval-episodes 10 --save-models (seed 1 partial: --seeds 2)
+# At 500k steps, median of 2 seeds over 10 episodes: lookahead 4,785 against MF(D) 4,304 (x1.11);
+# at 100k 2,059 against 1,337 (x1.54):
+# python -m sb3_dvpmc.benchmark --env HalfCheetah-v5 --algos mpcmfrl --seeds 2 \
+#     --budget 500000 --eval-freq 50000 --eval-episodes 10 --save-models
 HalfCheetah-v5:
   <<: *trpo-mujoco
   n_timesteps: !!float 5e5
