@@ -1,12 +1,28 @@
-"""Fitting of a dynamics model and a reward model on a dataset of transitions."""
+"""Fitting of the learned transition models (dynamics, reward, termination) on stored transitions."""
+
+from collections.abc import Callable
 
 import numpy as np
 import torch as th
+from torch import nn
 
-from sb3_dvpmc.common.models import PredictiveModel, RewardModel
+from sb3_dvpmc.common.models import PredictiveModel, RewardModel, TerminationModel
 
 
-def fit_dynamics_and_reward(
+def validation_split(n_total: int, validation_fraction: float, max_validation: int = 10_000) -> tuple[np.ndarray, np.ndarray]:
+    """
+    A fixed pseudo-random split of ``n_total`` transitions: transition i is held out at every fit,
+    so the validation losses of successive fits are measured on the same transitions.
+
+    :return: Training indices and (at most ``max_validation``) validation indices.
+    """
+    is_val = np.random.default_rng(12345).random(n_total) < validation_fraction
+    if is_val.all():
+        is_val[:] = False
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)[:max_validation]
+
+
+def fit_transition_models(
     dynamics: PredictiveModel,
     reward_model: RewardModel | None,
     optimizer: th.optim.Optimizer,
@@ -14,26 +30,30 @@ def fit_dynamics_and_reward(
     gradient_steps: int,
     batch_size: int,
     validation_fraction: float = 0.1,
-    max_validation: int = 10_000,
+    termination_model: TerminationModel | None = None,
+    on_skip: Callable[[], None] | None = None,
 ) -> dict[str, float]:
     """
     Fit a dynamics model on state differences (seed 001, Eq. 1; seed 000, Algorithm 1 line 19) and
-    optionally a reward model, with Adam minibatches drawn from ``data``.
+    optionally a reward model and a termination classifier, with Adam minibatches drawn from ``data``.
 
-    The normalisation statistics of both models are refreshed from the training part of the data
-    first (SB3's ``RunningMeanStd`` through :class:`~sb3_dvpmc.common.normalization.Normalizer`).
-    A fixed pseudo-random split holds ``validation_fraction`` of the transitions out, so the
-    validation loss of successive fits is measured on the same transitions.
+    The normalisation statistics of the models are refreshed from the training part of the data
+    first (SB3's ``RunningMeanStd`` through :class:`~sb3_dvpmc.common.normalization.Normalizer`);
+    :func:`validation_split` holds ``validation_fraction`` of the transitions out. The termination
+    classifier is only fitted once the data hold a termination, with a class-balancing weight.
 
     :param dynamics: The dynamics model.
     :param reward_model: The reward model, or ``None``.
-    :param optimizer: Optimiser over the parameters of both models.
-    :param data: ``obs``, ``actions`` (scaled to [-1, 1]), ``next_obs`` and ``rewards`` as flat arrays.
+    :param optimizer: Optimiser over the parameters of all fitted models.
+    :param data: ``obs``, ``actions`` (scaled to [-1, 1]), ``next_obs``, ``rewards`` (and
+        ``terminated`` when a termination model is given) as flat arrays.
     :param gradient_steps: Number of Adam steps.
     :param batch_size: Minibatch size.
     :param validation_fraction: Fraction of transitions held out, in [0, 1).
-    :param max_validation: At most this many held-out transitions are scored.
-    :return: Mean training losses and validation losses, keyed ``model/<name>_loss`` and ``model/<name>_val_loss``.
+    :param termination_model: The termination classifier, or ``None``.
+    :param on_skip: Called for every step skipped because its loss was not finite.
+    :return: Mean training losses and validation losses, keyed ``model/<name>_loss`` and
+        ``model/<name>_val_loss``, and ``model/n_terminal`` (terminations in the training split).
     """
     n_total = len(data["obs"])
     if n_total == 0:
@@ -41,56 +61,65 @@ def fit_dynamics_and_reward(
     for key in ("obs", "actions", "next_obs", "rewards"):
         if not np.all(np.isfinite(data[key])):
             raise ValueError(f"Cannot fit the models: the dataset's {key!r} contain NaN or inf values.")
-    is_val = np.random.default_rng(12345).random(n_total) < validation_fraction
-    if is_val.all():
-        is_val[:] = False
-    train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)[:max_validation]
+    train_idx, val_idx = validation_split(n_total, validation_fraction)
 
     obs, actions, next_obs, rewards = data["obs"], data["actions"], data["next_obs"], data["rewards"]
-    dynamics.obs_normalizer.set_from_data(obs[train_idx])
-    dynamics.delta_normalizer.set_from_data(next_obs[train_idx] - obs[train_idx])
+    terminated = data.get("terminated", np.zeros(n_total, dtype=np.float32))
+    dynamics.set_normalizers(obs[train_idx], next_obs[train_idx])
     if reward_model is not None:
         reward_model.obs_normalizer.set_from_data(obs[train_idx])
         reward_model.reward_normalizer.set_from_data(rewards[train_idx])
+    n_terminal = float(terminated[train_idx].sum())
+    if termination_model is not None and n_terminal == 0:
+        termination_model = None  # nothing to learn yet
+    if termination_model is not None:
+        termination_model.obs_normalizer.set_from_data(next_obs[train_idx])
 
     device = dynamics.obs_normalizer.mean.device
+    pos_weight = th.tensor(float(np.clip((len(train_idx) - n_terminal) / max(n_terminal, 1.0), 1.0, 1000.0)), device=device)
 
     def tensor(x: np.ndarray) -> th.Tensor:
         return th.as_tensor(x, dtype=th.float32, device=device)
 
-    t_obs, t_act, t_next, t_rew = map(tensor, (obs, actions, next_obs, rewards))
+    t_obs, t_act, t_next, t_rew, t_term = map(tensor, (obs, actions, next_obs, rewards, terminated))
 
     def losses(idx: th.Tensor) -> dict[str, th.Tensor]:
         out = {"dynamics": dynamics.loss(t_obs[idx], t_act[idx], t_next[idx])}
         if reward_model is not None:
             out["reward"] = reward_model.loss(t_obs[idx], t_act[idx], t_next[idx], t_rew[idx])
+        if termination_model is not None:
+            out["termination"] = termination_model.loss(t_next[idx], t_term[idx], pos_weight)
         return out
 
-    dynamics.train()
-    if reward_model is not None:
-        reward_model.train()
+    models = [model for model in (dynamics, reward_model, termination_model) if model is not None]
+    for model in models:
+        model.train()
     train_idx_t = th.as_tensor(train_idx, device=device)
     batch = min(batch_size, len(train_idx))
+    # Batch normalisation cannot train on a single sample.
+    can_train = batch >= 2 or not any(isinstance(m, nn.BatchNorm1d) for m in dynamics.modules())
     sums: dict[str, float] = {}
     n_steps = 0
-    for _ in range(gradient_steps):
+    for _ in range(gradient_steps if can_train else 0):
         idx = train_idx_t[th.randint(len(train_idx), (batch,), device=device)]
         parts = losses(idx)
         loss = sum(parts.values(), th.zeros((), device=device))
         if not th.isfinite(loss):
-            continue  # a diverged step must not poison the weights; the caller sees fewer steps
+            if on_skip is not None:
+                on_skip()  # a diverged step must not poison the weights
+            continue
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         n_steps += 1
         for key, part in parts.items():
             sums[key] = sums.get(key, 0.0) + part.item()
-    dynamics.eval()
-    if reward_model is not None:
-        reward_model.eval()
+    for model in models:
+        model.eval()
 
     logs = {f"model/{key}_loss": total / max(n_steps, 1) for key, total in sums.items()}
-    logs["model/n_skipped_steps"] = float(gradient_steps - n_steps)
+    logs["model/n_skipped_steps"] = float((gradient_steps if can_train else 0) - n_steps)
+    logs["model/n_terminal"] = n_terminal
     if len(val_idx) > 0:
         with th.no_grad():
             for key, val_loss in losses(th.as_tensor(val_idx, device=device)).items():

@@ -23,6 +23,7 @@ from torch.nn import functional as F
 
 from sb3_dvpmc.common.buffer_utils import buffer_transitions
 from sb3_dvpmc.common.goals import GoalReward, check_goal_env, check_goal_spaces, flatten_goal_obs, is_goal_based
+from sb3_dvpmc.common.model_fitting import fit_transition_models, validation_split
 from sb3_dvpmc.common.planners import PLANNERS, make_planner
 from sb3_dvpmc.common.scoring import OBJECTIVES, TransitionFn
 from sb3_dvpmc.common.utils import check_finite_weights
@@ -380,72 +381,25 @@ class DVPMC(OffPolicyAlgorithm):
         n_total = len(data["obs"])
         if n_total == 0:
             return {}
-        # A fixed pseudo-random split: transition i is in the validation set at every fit.
-        is_val = np.random.default_rng(12345).random(n_total) < self.validation_fraction
-        if is_val.all():
-            is_val[:] = False
-        train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)[:10_000]
-
-        obs, actions, next_obs = data["obs"], data["actions"], data["next_obs"]
-        rewards, terminated = data["rewards"], data["terminated"]
-        policy.dynamics.set_normalizers(obs[train_idx], next_obs[train_idx])
+        train_idx, _ = validation_split(n_total, self.validation_fraction)
         for value_model in (policy.value, policy.value_target):
             if value_model.obs_normalizer is not None:
-                value_model.obs_normalizer.set_from_data(obs[train_idx])
-        if policy.reward_model is not None:
-            policy.reward_model.obs_normalizer.set_from_data(obs[train_idx])
-            policy.reward_model.reward_normalizer.set_from_data(rewards[train_idx])
-        n_terminal = float(terminated[train_idx].sum())
-        fit_termination = policy.termination_model is not None and n_terminal > 0
-        if fit_termination:
-            assert policy.termination_model is not None
-            policy.termination_model.obs_normalizer.set_from_data(next_obs[train_idx])
-            policy.termination_seen.fill_(True)
-        pos_weight = th.tensor(
-            float(np.clip((len(train_idx) - n_terminal) / max(n_terminal, 1.0), 1.0, 1000.0)), device=self.device
-        )
-
-        def tensor(x: np.ndarray) -> th.Tensor:
-            return th.as_tensor(x, dtype=th.float32, device=self.device)
-
-        t_obs, t_act, t_next, t_rew, t_term = map(tensor, (obs, actions, next_obs, rewards, terminated))
-
-        def losses(idx: th.Tensor) -> dict[str, th.Tensor]:
-            out = {"dynamics": policy.dynamics.loss(t_obs[idx], t_act[idx], t_next[idx])}
-            if policy.reward_model is not None:
-                out["reward"] = policy.reward_model.loss(t_obs[idx], t_act[idx], t_next[idx], t_rew[idx])
-            if fit_termination:
-                assert policy.termination_model is not None
-                out["termination"] = policy.termination_model.loss(t_next[idx], t_term[idx], pos_weight)
-            return out
-
+                value_model.obs_normalizer.set_from_data(data["obs"][train_idx])
         policy.set_training_mode(True)
-        train_idx_t = th.as_tensor(train_idx, device=self.device)
-        batch = min(self.model_batch_size, len(train_idx))
-        sums: dict[str, float] = {}
-        n_steps = 0
-        for _ in range(self.model_gradient_steps):
-            idx = train_idx_t[th.randint(len(train_idx), (batch,), device=self.device)]
-            if batch < 2 and policy.batch_norm:
-                break  # batch norm cannot train on one sample
-            parts = losses(idx)
-            loss = sum(parts.values(), th.zeros((), device=self.device))
-            if not th.isfinite(loss):
-                self._skip_update("model fitting")
-                continue
-            policy.model_optimizer.zero_grad()
-            loss.backward()
-            policy.model_optimizer.step()
-            n_steps += 1
-            for key, part in parts.items():
-                sums[key] = sums.get(key, 0.0) + part.item()
+        logs = fit_transition_models(
+            policy.dynamics,
+            policy.reward_model,
+            policy.model_optimizer,
+            data,
+            gradient_steps=self.model_gradient_steps,
+            batch_size=self.model_batch_size,
+            validation_fraction=self.validation_fraction,
+            termination_model=policy.termination_model,
+            on_skip=lambda: self._skip_update("model fitting"),
+        )
         policy.set_training_mode(False)
-
-        logs = {f"model/{key}_loss": total / max(n_steps, 1) for key, total in sums.items()}
-        if len(val_idx) > 0:
-            with th.no_grad():
-                for key, val_loss in losses(th.as_tensor(val_idx, device=self.device)).items():
-                    logs[f"model/{key}_val_loss"] = val_loss.item()
+        if policy.termination_model is not None and logs["model/n_terminal"] > 0:
+            policy.termination_seen.fill_(True)  # the classifier is trusted once it saw a termination
         self._last_model_fit_step = self.num_timesteps
         self._episodes_since_model_fit = 0
         self._n_model_fits += 1

@@ -23,7 +23,7 @@ from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
 from sb3_dvpmc.common.buffer_utils import buffer_transitions
-from sb3_dvpmc.common.model_fitting import fit_dynamics_and_reward
+from sb3_dvpmc.common.model_fitting import fit_transition_models
 from sb3_dvpmc.common.utils import check_finite_weights
 from sb3_dvpmc.mpcmfrl.policies import DynamicsFn, MPCMFRLPolicy, RewardFn, check_lookahead_settings
 
@@ -426,7 +426,7 @@ class MPCMFRL(BaseAlgorithm):
         assert self.replay_buffer is not None
         self.policy.sync_normalization(self.get_vec_normalize_env())
         data = buffer_transitions(self.replay_buffer)
-        logs = fit_dynamics_and_reward(
+        logs = fit_transition_models(
             self.policy.dynamics,
             self.policy.reward_model,
             self.policy.model_optimizer,
@@ -475,7 +475,7 @@ class MPCMFRL(BaseAlgorithm):
 
     # ----------------------------------------------------------------- acting
     def _sync_policy(self) -> None:
-        check_lookahead_settings(self.horizon, self.n_samples, self.n_elites, self.sampler, self.selection)
+        # The policy validates the settings when it plans.
         for name in _ACTING:
             setattr(self.policy, name, getattr(self, name))
         self.policy.sync_normalization(self.get_vec_normalize_env())
