@@ -123,6 +123,18 @@ VARIANTS: dict[str, list[tuple[str, dict[str, Any], bool]]] = {
 ALGOS = ("dvpmc", "sac", "td3", "mpcmfrl", "mpcmfrl_ppo")
 
 
+def base_algo(algo: str) -> str:
+    """
+    The algorithm of a row name: ``"<algo>-<label>"`` (e.g. ``dvpmc-mppi-ensemble``) is ``<algo>`` with
+    the ``--algo-kwargs`` given for the full name, so several settings of one algorithm can run side
+    by side in one benchmark folder.
+    """
+    name = algo.split("-", 1)[0]
+    if name not in ALGOS:
+        raise ValueError(f"Unknown algo={algo!r}; supported: {sorted(ALGOS)}, optionally followed by '-<label>'")
+    return name
+
+
 def is_goal_env(env_id: str) -> bool:
     """Whether ``env_id`` is goal-based (Dict observations with a ``desired_goal``); registers gymnasium-robotics."""
     import gymnasium as gym
@@ -148,8 +160,7 @@ def make_algo(algo: str, env_id: str | Any, seed: int, algo_kwargs: dict[str, An
 
     from sb3_dvpmc import DVPMC, MPCMFRL
 
-    if algo not in ALGOS:
-        raise ValueError(f"Unknown algo={algo!r}; supported: {sorted(ALGOS)}")
+    algo = base_algo(algo)
     if algo == "mpcmfrl":
         kwargs = {**ZOO_TRPO_MUJOCO, **ZOO_TRPO_ENV.get(str(env_id), {}), **algo_kwargs}
         return MPCMFRL("MlpPolicy", env_id, base_algo="trpo", seed=seed, verbose=0, **kwargs)
@@ -164,6 +175,7 @@ def make_algo(algo: str, env_id: str | Any, seed: int, algo_kwargs: dict[str, An
 
 def make_train_env(algo: str, env_id: str, seed: int) -> Any:
     """The training env: the env id itself, or RL Zoo's VecNormalize setup for the MPCMFRL learners."""
+    algo = base_algo(algo)
     if algo not in NORMALIZED:
         return env_id
     from stable_baselines3.common.env_util import make_vec_env
@@ -447,12 +459,15 @@ def summarize(
     algos: Sequence[str],
     checkpoints: Sequence[int] = (),
     include_partial: bool = False,
+    ratio_to: str = "mf_d",
 ) -> str:
     """
     Write ``summary.csv`` and ``summary.md`` and return the markdown table.
 
     :param checkpoints: Env steps at which the table also reports the median return over seeds
-        (and its ratio to the median of ``mf_d``, the deterministic base policy, where present).
+        (and its ratio to the median of the ``ratio_to`` row where present).
+    :param ratio_to: Row the checkpoint returns are compared with (``mf_d``, the deterministic base
+        policy of MPCMFRL, by default; ``sac`` for the DVPMC benchmarks).
     :param include_partial: Include runs still in progress (see :func:`read_runs`).
     """
     runs = read_runs(out_dir, include_partial)
@@ -478,7 +493,7 @@ def summarize(
         + ("| final success rate, median [range] " if goal else "")
         + "| final return, median [range] | train wall-clock (s) | ms per predict call, 1 env | ms per predict call, 8 envs |"
     )
-    header += "".join(f" return at {step:,}, median [range] (x mf_d) |" for step in checkpoints)
+    header += "".join(f" return at {step:,}, median [range] (x {ratio_to}) |" for step in checkpoints)
     lines = [header, "|---" * (9 + int(goal) + len(checkpoints)) + "|"]
     rows_of = [name for algo in algos for name, _, _ in VARIANTS.get(algo, [(algo, {}, True)])]  # ablations after their run
     ordered = [a for a in rows_of if any(r["algo"] == a for r in rows)] + sorted({r["algo"] for r in rows} - set(rows_of))
@@ -501,8 +516,8 @@ def summarize(
             f"| {_median_range([r.get('act_ms_batch8', float('nan')) for r in sub], '{:.2f}')} |"
         )
         for step in checkpoints:
-            ratio = median_at(algo, step) / median_at("mf_d", step)
-            ratio_s = f" (x{ratio:.2f})" if np.isfinite(ratio) and median_at("mf_d", step) > 0 else ""
+            ratio = median_at(algo, step) / median_at(ratio_to, step)
+            ratio_s = f" (x{ratio:.2f})" if np.isfinite(ratio) and median_at(ratio_to, step) > 0 else ""
             line += f" {_median_range([r[f'return_at_{step}'] for r in sub], '{:.1f}')}{ratio_s} |"
         lines.append(line)
     table = "\n".join(lines)
@@ -567,12 +582,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--include-partial", action="store_true", help="also summarise runs still in progress (.csv.partial)"
     )
+    parser.add_argument("--ratio-to", default="mf_d", help="row that checkpoint returns are compared with (e.g. sac)")
     parser.add_argument("--summarize-only", action="store_true", help="rebuild table and plot from existing runs")
     parser.add_argument("--latency-only", action="store_true", help="only time actions at 1 and 8 envs (idle machine)")
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.budget < 1 or args.eval_freq < 1 or args.eval_episodes < 1:
         parser.error("--seeds, --budget, --eval-freq and --eval-episodes must be >= 1")
-    unknown = set(args.algos) - set(ALGOS)
+    unknown = {algo for algo in args.algos if algo.split("-", 1)[0] not in ALGOS}
     if unknown:
         parser.error(f"unknown algos {sorted(unknown)}; supported: {', '.join(ALGOS)}")
 
@@ -614,7 +630,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             for path in pool.map(run_one, configs):
                 print("finished", path, flush=True)
-    print(summarize(out_dir, args.threshold, args.algos, args.checkpoints, args.include_partial))
+    print(summarize(out_dir, args.threshold, args.algos, args.checkpoints, args.include_partial, args.ratio_to))
     print("plot:", plot(out_dir, args.env, args.threshold, args.algos, args.include_partial))
 
 
