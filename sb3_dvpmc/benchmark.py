@@ -48,6 +48,7 @@ SUMMARY_FIELDS = [
     "train_wall_s",
     "act_ms_batch1",
     "act_ms_batch8",
+    "matmul_fraction_batch8",
     "final_success_rate",
 ]
 
@@ -236,33 +237,66 @@ def evaluate_success(model: Any, eval_env: Any, n_episodes: int) -> tuple[list[f
     return [float(r) for r in returns], float(np.mean(successes)) if successes else float("nan")
 
 
-def action_latency_ms(model: Any, env_id: str, n_envs: int, n_calls: int = 50) -> float:
-    """Mean milliseconds per ``predict(deterministic=True)`` call on a batch of ``n_envs`` real observations."""
+def _real_obs(env_id: str, n_envs: int) -> Any:
     from stable_baselines3.common.env_util import make_vec_env
 
     env = make_vec_env(env_id, n_envs=n_envs, seed=12345)
     obs = env.reset()
+    env.close()
+    return obs
+
+
+def action_latency_ms(model: Any, env_id: str, n_envs: int, n_calls: int = 50) -> float:
+    """Mean milliseconds per ``predict(deterministic=True)`` call on a batch of ``n_envs`` real observations."""
+    obs = _real_obs(env_id, n_envs)
     model.predict(obs, deterministic=True)
     start = time.perf_counter()
     for _ in range(n_calls):
         model.predict(obs, deterministic=True)
-    env.close()
     return 1000.0 * (time.perf_counter() - start) / n_calls
 
 
-def measure_latency(env_id: str, algos: Sequence[str], out_dir: str, warmup_steps: int = 1000) -> str:
+def matmul_fraction(model: Any, env_id: str, n_envs: int) -> float:
+    """
+    Time of the matrix products of one ``predict`` call (replayed alone) over the time of the call,
+    for ``n_envs`` real observations (see :func:`sb3_dvpmc.common.profiling.planning_throughput`).
+    """
+    from sb3_dvpmc.common.profiling import planning_throughput
+
+    obs = _real_obs(env_id, n_envs)
+    return planning_throughput(lambda: model.predict(obs, deterministic=True))["matmul_fraction"]
+
+
+def planned(algo: str) -> bool:
+    """Whether the algorithm acts by planning through a model (the matmul fraction is reported for these)."""
+    return base_algo(algo) in ("dvpmc", "mpcmfrl", "mpcmfrl_ppo")
+
+
+def measure_latency(
+    env_id: str, algos: Sequence[str], out_dir: str, warmup_steps: int = 1000, algo_kwargs: dict[str, Any] | None = None
+) -> str:
     """
     Milliseconds per action of each algorithm at 1 and 8 envs, after ``warmup_steps`` of training
-    (so DVPMC plans with fitted models), with one torch thread. Meant for an otherwise idle machine.
+    (so DVPMC plans with fitted models), with one torch thread, and for the planners the fraction of
+    the planning time that its matrix products alone take (the speed limit of the same shapes).
+    Meant for an otherwise idle machine.
     """
     import torch as th
 
     th.set_num_threads(1)
-    lines = ["| algo | ms per predict call, 1 env | ms per predict call, 8 envs |", "|---|---|---|"]
+    lines = [
+        "| algo | ms per predict call, 1 env | ms per predict call, 8 envs | matmul time / planning time, 1 env "
+        "| matmul time / planning time, 8 envs |",
+        "|---|---|---|---|---|",
+    ]
     for algo in algos:
-        model = make_algo(algo, env_id, 0, {})
+        model = make_algo(algo, make_train_env(algo, env_id, 0), 0, (algo_kwargs or {}).get(algo, {}))
         model.learn(warmup_steps)
-        lines.append(f"| {algo} | {action_latency_ms(model, env_id, 1):.2f} | {action_latency_ms(model, env_id, 8):.2f} |")
+        fractions = [f"{matmul_fraction(model, env_id, n):.2f}" if planned(algo) else "-" for n in (1, 8)]
+        lines.append(
+            f"| {algo} | {action_latency_ms(model, env_id, 1):.2f} | {action_latency_ms(model, env_id, 8):.2f} "
+            f"| {fractions[0]} | {fractions[1]} |"
+        )
     table = "\n".join(lines)
     with open(os.path.join(out_dir, "latency.md"), "w") as f:
         f.write(table + "\n")
@@ -351,9 +385,11 @@ def run_one(cfg: RunConfig) -> str:
         if os.path.exists(name_path + ".partial"):
             os.remove(name_path + ".partial")
     model.learn(cfg.budget, callback=PeriodicEval())
-    latency = {n: action_latency_ms(model, cfg.env_id, n) for n in (1, 8)}
+    timing = {f"act_ms_batch{n}": action_latency_ms(model, cfg.env_id, n) for n in (1, 8)}
+    if planned(cfg.algo):
+        timing["matmul_fraction_batch8"] = matmul_fraction(model, cfg.env_id, 8)
     with open(os.path.join(runs_dir, f"{variants[0][0]}_seed{cfg.seed}.json"), "w") as f:
-        json.dump({"act_ms_batch1": latency[1], "act_ms_batch8": latency[8]}, f)
+        json.dump(timing, f)
     for name_path in paths.values():
         os.replace(name_path + ".partial", name_path)  # a run file exists only once the run is complete
     os.remove(path + ".claim")
@@ -491,10 +527,11 @@ def summarize(
     header = (
         "| algo | seeds | reached | steps to threshold, median [range] | train wall-clock to threshold (s) "
         + ("| final success rate, median [range] " if goal else "")
-        + "| final return, median [range] | train wall-clock (s) | ms per predict call, 1 env | ms per predict call, 8 envs |"
+        + "| final return, median [range] | train wall-clock (s) | ms per predict call, 1 env | ms per predict call, 8 envs "
+        "| matmul time / planning time, 8 envs |"
     )
     header += "".join(f" return at {step:,}, median [range] (x {ratio_to}) |" for step in checkpoints)
-    lines = [header, "|---" * (9 + int(goal) + len(checkpoints)) + "|"]
+    lines = [header, "|---" * (10 + int(goal) + len(checkpoints)) + "|"]
     rows_of = [name for algo in algos for name, _, _ in VARIANTS.get(algo, [(algo, {}, True)])]  # ablations after their run
     ordered = [a for a in rows_of if any(r["algo"] == a for r in rows)] + sorted({r["algo"] for r in rows} - set(rows_of))
 
@@ -513,7 +550,8 @@ def summarize(
             + f"| {_median_range([r['final_return'] for r in sub], '{:.1f}')} "
             f"| {_median_range([r['train_wall_s'] for r in sub])} "
             f"| {_median_range([r.get('act_ms_batch1', float('nan')) for r in sub], '{:.2f}')} "
-            f"| {_median_range([r.get('act_ms_batch8', float('nan')) for r in sub], '{:.2f}')} |"
+            f"| {_median_range([r.get('act_ms_batch8', float('nan')) for r in sub], '{:.2f}')} "
+            f"| {_median_range([r.get('matmul_fraction_batch8', float('nan')) for r in sub], '{:.2f}')} |"
         )
         for step in checkpoints:
             ratio = median_at(algo, step) / median_at(ratio_to, step)
@@ -595,7 +633,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     out_dir = args.out or os.path.join("benchmarks", args.env)
     os.makedirs(out_dir, exist_ok=True)
     if args.latency_only:
-        print(measure_latency(args.env, args.algos, out_dir))
+        print(measure_latency(args.env, args.algos, out_dir, algo_kwargs=args.algo_kwargs))
         return
     if not args.summarize_only:
         done = read_runs(out_dir)

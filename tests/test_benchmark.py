@@ -34,24 +34,38 @@ def test_median_counts_unreached_seeds():
 
 def test_tiny_benchmark_writes_csv_table_and_plot(tmp_path):
     out = tmp_path / "bench"
-    argv = ["--env", "Pendulum-v1", "--algos", "dvpmc", "td3", "--seeds", "1", "--budget", "200"]
+    argv = ["--env", "Pendulum-v1", "--algos", "dvpmc", "dvpmc-h3", "td3", "--seeds", "1", "--budget", "200"]
     argv += ["--eval-freq", "100", "--eval-episodes", "2", "--threshold", "-2000", "--workers", "1", "--out", str(out)]
+    argv += ["--algo-kwargs", json.dumps({"dvpmc-h3": {"horizon": 3}}), "--ratio-to", "td3", "--checkpoints", "200"]
     benchmark.main(argv)
-    for algo in ("dvpmc", "td3"):
+    for algo in ("dvpmc", "dvpmc-h3", "td3"):
         with open(out / "runs" / f"{algo}_seed0.csv") as f:
             written = list(csv.DictReader(f))
         assert [int(r["timesteps"]) for r in written] == [100, 200]
     with open(out / "summary.csv") as f:
         summary = {r["algo"]: r for r in csv.DictReader(f)}
-    assert set(summary) == {"dvpmc", "td3"}
+    assert set(summary) == {"dvpmc", "dvpmc-h3", "td3"}
     assert float(summary["dvpmc"]["act_ms_batch8"]) > 0
+    # Planners report how much of their time the matrix products take; SAC/TD3 do not plan.
+    assert 0 < float(summary["dvpmc"]["matmul_fraction_batch8"]) <= 1.5
+    assert summary["td3"]["matmul_fraction_batch8"] == ""
+    assert "return at 200, median [range] (x td3)" in (out / "summary.md").read_text()
     assert (out / "learning_curve.png").stat().st_size > 0
     assert "| dvpmc | 1 |" in (out / "summary.md").read_text()
+
+
+def test_labelled_rows_build_their_algorithm_with_their_own_settings():
+    model = benchmark.make_algo("dvpmc-short", "Pendulum-v1", 0, {"horizon": 3})
+    assert type(model).__name__ == "DVPMC" and model.horizon == 3
+    with pytest.raises(ValueError, match="supported"):
+        benchmark.base_algo("ppo-x")
 
 
 def test_bad_arguments_are_refused(tmp_path):
     with pytest.raises(SystemExit):
         benchmark.main(["--env", "Pendulum-v1", "--algos", "ppo", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        benchmark.main(["--env", "Pendulum-v1", "--algos", "ppo-x", "--out", str(tmp_path)])
 
 
 def test_return_at_takes_the_last_evaluation_at_or_before_the_step():
