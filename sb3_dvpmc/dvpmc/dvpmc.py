@@ -25,6 +25,7 @@ from sb3_dvpmc.common.buffer_utils import buffer_transitions
 from sb3_dvpmc.common.goals import GoalReward, check_goal_env, check_goal_spaces, flatten_goal_obs, is_goal_based
 from sb3_dvpmc.common.model_fitting import fit_transition_models, validation_split
 from sb3_dvpmc.common.planners import PLANNERS, make_planner
+from sb3_dvpmc.common.prior import fit_prior
 from sb3_dvpmc.common.scoring import OBJECTIVES, TransitionFn
 from sb3_dvpmc.common.utils import check_finite_weights
 from sb3_dvpmc.dvpmc.policies import DVPMCPolicy, MlpPolicy, MultiInputPolicy
@@ -87,6 +88,10 @@ class DVPMC(OffPolicyAlgorithm):
     :param termination_fn: Known termination ``fn(obs, action, next_obs) -> (batch,)`` (bool or
         probability); used instead of the learned termination model.
     :param learn_termination: Learn a termination classifier on the ``terminated`` flags.
+    :param prior_fraction: Fraction of the planner's population proposed by a learned policy prior,
+        in ``[0, 1)`` (0: no prior). The prior is fitted by behaviour cloning of the executed (planned)
+        actions at every model fit and proposes sequences imagined through the predictive model;
+        ``policy_kwargs`` may set ``prior_net_arch`` and ``prior_noise_std``.
     :param policy_kwargs: Additional arguments of the policy (network sizes, ``batch_norm``, ...).
     :param stats_window_size: Window size for the rollout logging.
     :param tensorboard_log: The log location for TensorBoard (if None, no logging).
@@ -130,6 +135,7 @@ class DVPMC(OffPolicyAlgorithm):
         reward_fn: TransitionFn | None = None,
         termination_fn: TransitionFn | None = None,
         learn_termination: bool = True,
+        prior_fraction: float = 0.0,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -152,6 +158,7 @@ class DVPMC(OffPolicyAlgorithm):
             validation_fraction=validation_fraction,
             gamma=gamma,
             tau=tau,
+            prior_fraction=prior_fraction,
             planner_kwargs=dict(planner_kwargs or {}),
         )
         # Unsupported spaces fail with DVPMC's message, before SB3's own checks. Not when loading
@@ -207,6 +214,7 @@ class DVPMC(OffPolicyAlgorithm):
         self.reward_fn = reward_fn
         self.termination_fn = termination_fn
         self.learn_termination = learn_termination
+        self.prior_fraction = prior_fraction
 
         self._last_model_fit_step = -1
         self._episodes_since_model_fit = 0
@@ -252,6 +260,8 @@ class DVPMC(OffPolicyAlgorithm):
             raise bad("gamma", "it must be in [0, 1]")
         if not 0.0 < params["tau"] <= 1.0:
             raise bad("tau", "it must be in (0, 1]")
+        if not (isinstance(params["prior_fraction"], (int, float)) and 0.0 <= params["prior_fraction"] < 1.0):
+            raise bad("prior_fraction", "it must be in [0, 1) (0 disables the policy prior)")
 
     @staticmethod
     def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space, replay_buffer_class: Any) -> None:
@@ -297,6 +307,7 @@ class DVPMC(OffPolicyAlgorithm):
                 reward_fn=self.reward_fn,
                 termination_fn=self.termination_fn,
                 learn_termination=self.learn_termination,
+                prior_fraction=self.prior_fraction,
                 planner_seed=0 if self.seed is None else int(self.seed),
             )
         )
@@ -315,7 +326,10 @@ class DVPMC(OffPolicyAlgorithm):
         self._attach_goal_reward()
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        return ["policy", "policy.optimizer", "policy.model_optimizer"], []
+        optimizers = ["policy.optimizer", "policy.model_optimizer"]
+        if self.policy.prior_optimizer is not None:
+            optimizers.append("policy.prior_optimizer")
+        return ["policy", *optimizers], []
 
     # ------------------------------------------------------------------ acting
     def _sample_action(
@@ -400,6 +414,18 @@ class DVPMC(OffPolicyAlgorithm):
         policy.set_training_mode(False)
         if policy.termination_model is not None and logs["model/n_terminal"] > 0:
             policy.termination_seen.fill_(True)  # the classifier is trusted once it saw a termination
+        if policy.prior is not None and policy.prior_optimizer is not None:
+            planned = self._planned_transitions(n_total)
+            if len(planned) > 0:
+                logs["model/prior_loss"] = fit_prior(
+                    policy.prior,
+                    policy.prior_optimizer,
+                    data["obs"][planned],
+                    data["actions"][planned],
+                    self.model_gradient_steps,
+                    self.model_batch_size,
+                )
+                policy.prior_fitted.fill_(True)
         self._last_model_fit_step = self.num_timesteps
         self._episodes_since_model_fit = 0
         self._n_model_fits += 1
@@ -408,6 +434,18 @@ class DVPMC(OffPolicyAlgorithm):
         self.logger.record("model/n_fits", self._n_model_fits)
         self.logger.record("model/n_transitions", n_total)
         return logs
+
+    def _planned_transitions(self, n_total: int) -> np.ndarray:
+        """
+        Indices (in :func:`buffer_transitions` order) of the transitions whose action the planner
+        chose: all once the buffer has wrapped, otherwise those collected from ``learning_starts`` on
+        (the earlier ones are SB3's uniform random warm-up actions, which the prior must not imitate).
+        """
+        assert self.replay_buffer is not None
+        if self.replay_buffer.full:
+            return np.arange(n_total)
+        first_position = -(-self.learning_starts // self.n_envs)  # ceil: one position holds n_envs transitions
+        return np.arange(first_position * self.n_envs, n_total)
 
     def _skip_update(self, what: str) -> None:
         self._n_skipped_updates += 1

@@ -12,6 +12,7 @@ from torch import nn
 from sb3_dvpmc.common.goals import check_goal_spaces, flatten_goal_obs, goal_dims
 from sb3_dvpmc.common.models import PredictiveModel, RewardModel, TerminationModel, ValueModel
 from sb3_dvpmc.common.planners import BasePlanner, make_planner
+from sb3_dvpmc.common.prior import PolicyPrior
 from sb3_dvpmc.common.scoring import OBJECTIVES, TrajectoryScorer, TransitionFn
 
 
@@ -51,6 +52,11 @@ class DVPMCPolicy(BasePolicy):
         probabilities; replaces the learned termination model.
     :param learn_termination: Learn a termination classifier when no ``termination_fn`` is given.
     :param planner_seed: Seed of the planner's generator for deterministic predictions.
+    :param prior_fraction: Fraction of the planner's population proposed by a learned policy prior
+        (:class:`~sb3_dvpmc.common.prior.PolicyPrior`, behaviour cloning of the executed actions), in
+        ``[0, 1)``; 0 disables the prior.
+    :param prior_net_arch: Hidden layers of the policy prior.
+    :param prior_noise_std: Noise added to the prior's actions in its proposals (normalised units).
     :param optimizer_class: Optimiser class (Adam by default).
     :param optimizer_kwargs: Extra keyword arguments of the optimisers.
     :param normalize_images: Unused (images are not supported), kept for SB3's interface.
@@ -78,6 +84,9 @@ class DVPMCPolicy(BasePolicy):
         termination_fn: TransitionFn | None = None,
         learn_termination: bool = True,
         planner_seed: int = 0,
+        prior_fraction: float = 0.0,
+        prior_net_arch: list[int] | None = None,
+        prior_noise_std: float = 0.1,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         normalize_images: bool = False,
@@ -122,6 +131,11 @@ class DVPMCPolicy(BasePolicy):
         self.termination_fn = termination_fn
         self.learn_termination = learn_termination
         self.planner_seed = planner_seed
+        if not 0.0 <= prior_fraction < 1.0:
+            raise ValueError(f"prior_fraction={prior_fraction!r}: it must be in [0, 1) (0 disables the policy prior)")
+        self.prior_fraction = prior_fraction
+        self.prior_net_arch = list(prior_net_arch or [256, 256])
+        self.prior_noise_std = prior_noise_std
 
         action_dim = int(np.prod(action_space.shape))
         self.obs_dim, self.action_dim = obs_dim, action_dim
@@ -146,6 +160,11 @@ class DVPMCPolicy(BasePolicy):
         )
         # An untrained classifier predicts p = 0.5 everywhere: only trust it once terminations were seen.
         self.register_buffer("termination_seen", th.zeros((), dtype=th.bool))
+        self.prior = (
+            PolicyPrior(obs_dim, action_dim, self.prior_net_arch, activation_fn, prior_noise_std) if prior_fraction > 0 else None
+        )
+        # The prior only proposes once it was fitted on planned actions.
+        self.register_buffer("prior_fitted", th.zeros((), dtype=th.bool))
 
         self.optimizer = optimizer_class(self.value.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
         model_params = list(self.dynamics.parameters())
@@ -153,6 +172,19 @@ class DVPMCPolicy(BasePolicy):
             if extra is not None:
                 model_params += list(extra.parameters())
         self.model_optimizer = optimizer_class(model_params, lr=model_learning_rate, **self.optimizer_kwargs)  # type: ignore[call-arg]
+        self.prior_optimizer = (
+            optimizer_class(self.prior.parameters(), lr=model_learning_rate, **self.optimizer_kwargs)  # type: ignore[call-arg]
+            if self.prior is not None
+            else None
+        )
+
+    @property
+    def n_proposals(self) -> int:
+        """Sequences per env that the policy prior proposes to the planner at every call."""
+        population = int(self.planner_kwargs.get("population_size", getattr(self.planner, "population_size", 0)))
+        if self.prior is None or population < 2:
+            return 0
+        return min(max(1, round(self.prior_fraction * population)), population - 1)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -173,6 +205,9 @@ class DVPMCPolicy(BasePolicy):
                 termination_fn=self.termination_fn,
                 learn_termination=self.learn_termination,
                 planner_seed=self.planner_seed,
+                prior_fraction=self.prior_fraction,
+                prior_net_arch=self.prior_net_arch,
+                prior_noise_std=self.prior_noise_std,
                 optimizer_class=self.optimizer_class,
                 optimizer_kwargs=self.optimizer_kwargs,
                 lr_schedule=self._dummy_schedule,
@@ -232,7 +267,10 @@ class DVPMCPolicy(BasePolicy):
         if deterministic:
             generator = th.Generator(device=obs.device)
             generator.manual_seed(self.planner_seed)
-        return self.planner.plan(obs, self.make_scorer(), generator=generator)
+        proposals = None
+        if self.prior is not None and bool(self.prior_fitted) and self.n_proposals > 0:
+            proposals = self.prior.propose(obs, self.dynamics, self.n_proposals, self.planner.horizon, generator)
+        return self.planner.plan(obs, self.make_scorer(), generator=generator, proposals=proposals)
 
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)

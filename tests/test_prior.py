@@ -1,0 +1,93 @@
+"""The policy prior of DVPMC: behaviour cloning, proposals through the model, and its use in planning."""
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_dvpmc import DVPMC
+from sb3_dvpmc.common.prior import PolicyPrior, fit_prior
+
+
+def test_behaviour_cloning_recovers_the_executed_policy():
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(2000, 3)).astype(np.float32)
+    actions = np.tanh(obs @ np.array([[0.8, -0.3], [0.1, 0.5], [-0.6, 0.2]], dtype=np.float32))
+    th.manual_seed(0)
+    prior = PolicyPrior(3, 2, [64, 64])
+    optimizer = th.optim.Adam(prior.parameters(), lr=3e-3)
+    untrained = prior.loss(th.as_tensor(obs), th.as_tensor(actions)).item()
+    fit_prior(prior, optimizer, obs, actions, gradient_steps=600, batch_size=256)
+    trained = prior.loss(th.as_tensor(obs), th.as_tensor(actions)).item()
+    assert trained < 0.05 * untrained and trained < 2e-3
+
+
+def test_proposals_follow_the_prior_through_the_model():
+    prior = PolicyPrior(2, 1, [8], noise_std=0.3)
+    # A prior that always answers +0.5, and a model that adds the action to the first state entry.
+    with th.no_grad():
+        for p in prior.net.parameters():
+            p.zero_()
+        prior.net[-1].bias.fill_(float(np.arctanh(0.5)))
+    states: list[th.Tensor] = []
+
+    def dynamics(obs: th.Tensor, action: th.Tensor) -> th.Tensor:
+        states.append(obs)
+        return obs + th.cat([action, th.zeros_like(action)], dim=-1)
+
+    obs = th.tensor([[0.0, 1.0], [5.0, 2.0], [9.0, 3.0]])
+    gen = th.Generator().manual_seed(0)
+    proposals = prior.propose(obs, dynamics, n_proposals=16, horizon=4, generator=gen)
+    assert proposals.shape == (3, 16, 4, 1)
+    assert proposals.abs().max() <= 1.0
+    # The first proposal of every env is the noise-free prior; the others are noisy around it.
+    assert th.allclose(proposals[:, 0], th.full((3, 4, 1), 0.5), atol=1e-6)
+    assert proposals[:, 1:].std() > 0.1 and abs(proposals[:, 1:].mean().item() - 0.5) < 0.15
+    # One batched model call per step with every env's proposals, starting from its own state.
+    assert len(states) == 4 and states[0].shape == (48, 2)
+    assert th.equal(states[0].view(3, 16, 2)[:, 0], obs)
+    expected = obs[:, 0, None, None] + proposals[..., 0].cumsum(dim=-1)[:, :, :-1]
+    assert th.allclose(th.stack([s.view(3, 16, 2)[..., 0] for s in states[1:]], dim=-1), expected, atol=1e-5)
+
+
+def test_the_prior_learns_from_planned_actions_only_and_proposes_in_planning():
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, learning_starts=120, population_size=16, n_elites=4, horizon=3,
+                  n_iterations=1, model_train_freq=60, model_gradient_steps=20, prior_fraction=0.25)
+    assert model.policy.n_proposals == 4
+    # The warm-up actions (the first 120 transitions) are uniform random: the prior must skip them.
+    model.learn(100)
+    assert not bool(model.policy.prior_fitted)
+    model.learn(200, reset_num_timesteps=False)
+    assert bool(model.policy.prior_fitted)
+    planned = model._planned_transitions(200)
+    assert planned[0] == 120 and planned[-1] == 199
+
+    calls = {}
+    original = model.policy.planner.plan
+
+    def spy(obs, score_fn, generator=None, proposals=None):
+        calls["proposals"] = proposals
+        return original(obs, score_fn, generator=generator, proposals=proposals)
+
+    model.policy.planner.plan = spy  # type: ignore[method-assign]
+    obs = np.zeros((1, 3), dtype=np.float32)
+    obs[0, 0] = 1.0
+    model.predict(obs, deterministic=True)
+    assert calls["proposals"].shape == (1, 4, 3, 1)
+
+
+def test_a_saved_prior_acts_the_same_after_load(tmp_path):
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=1, learning_starts=60, population_size=16, n_elites=4, horizon=3,
+                  n_iterations=1, model_train_freq=60, model_gradient_steps=10, prior_fraction=0.5)
+    model.learn(150)
+    obs = np.array([[0.3, 0.9, -0.2]], dtype=np.float32)
+    before = model.predict(obs, deterministic=True)[0]
+    model.save(tmp_path / "m.zip")
+    loaded = DVPMC.load(tmp_path / "m.zip")
+    assert bool(loaded.policy.prior_fitted) and loaded.policy.n_proposals == 8
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], before, atol=1e-6)
+
+
+@pytest.mark.parametrize("fraction", [-0.1, 1.0, 2])
+def test_bad_prior_fraction_is_refused_before_training(fraction):
+    with pytest.raises(ValueError, match="prior_fraction"):
+        DVPMC("MlpPolicy", "Pendulum-v1", prior_fraction=fraction)
