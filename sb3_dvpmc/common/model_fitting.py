@@ -6,6 +6,7 @@ import numpy as np
 import torch as th
 from torch import nn
 
+from sb3_dvpmc.common.ensemble import ProbabilisticEnsemble
 from sb3_dvpmc.common.models import PredictiveModel, RewardModel, TerminationModel
 
 
@@ -22,8 +23,28 @@ def validation_split(n_total: int, validation_fraction: float, max_validation: i
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)[:max_validation]
 
 
+def bootstrap_indices(train_idx: th.Tensor, n_members: int) -> th.Tensor:
+    """
+    One bootstrap resample of the training indices per ensemble member (PETS Sec. 4): ``n_train``
+    indices drawn with replacement, with torch's global generator.
+
+    :param train_idx: Training indices ``(n_train,)``.
+    :param n_members: Number of members.
+    :return: ``(n_members, n_train)``: row ``m`` is the dataset of member ``m``.
+    """
+    n_train = len(train_idx)
+    return train_idx[th.randint(n_train, (n_members, n_train), device=train_idx.device)]
+
+
+def ensemble_minibatch(bootstrap: th.Tensor, batch_size: int) -> th.Tensor:
+    """Indices ``(n_members, batch_size)``: member ``m`` draws its minibatch from its own resample ``bootstrap[m]``."""
+    n_members, n_train = bootstrap.shape
+    picks = th.randint(n_train, (n_members, batch_size), device=bootstrap.device)
+    return th.gather(bootstrap, 1, picks)
+
+
 def fit_transition_models(
-    dynamics: PredictiveModel,
+    dynamics: PredictiveModel | ProbabilisticEnsemble,
     reward_model: RewardModel | None,
     optimizer: th.optim.Optimizer,
     data: dict[str, np.ndarray],
@@ -42,7 +63,10 @@ def fit_transition_models(
     :func:`validation_split` holds ``validation_fraction`` of the transitions out. The termination
     classifier is only fitted once the data hold a termination, with a class-balancing weight.
 
-    :param dynamics: The dynamics model.
+    :param dynamics: The dynamics model: a deterministic :class:`~sb3_dvpmc.common.models.PredictiveModel`
+        (MSE) or a :class:`~sb3_dvpmc.common.ensemble.ProbabilisticEnsemble` (Gaussian NLL), whose
+        members each draw their minibatches ``(n_members, batch_size)`` from their own bootstrap
+        resample of the training split, drawn anew at every fit.
     :param reward_model: The reward model, or ``None``.
     :param optimizer: Optimiser over the parameters of all fitted models.
     :param data: ``obs``, ``actions`` (scaled to [-1, 1]), ``next_obs``, ``rewards`` (and
@@ -54,6 +78,11 @@ def fit_transition_models(
     :param on_skip: Called for every step skipped because its loss was not finite.
     :return: Mean training losses and validation losses, keyed ``model/<name>_loss`` and
         ``model/<name>_val_loss``, and ``model/n_terminal`` (terminations in the training split).
+        For an ensemble, ``model/dynamics_loss`` is the NLL loss, ``model/dynamics_val_loss`` the
+        MSE of the ensemble mean (comparable with the deterministic model's),
+        ``model/dynamics_val_nll`` the mean NLL of the members, and ``model/ensemble_spread`` the
+        variance over members of their predicted means (normalised units, validation split, or
+        training split without one), which shows the members differ.
     """
     n_total = len(data["obs"])
     if n_total == 0:
@@ -83,8 +112,10 @@ def fit_transition_models(
 
     t_obs, t_act, t_next, t_rew, t_term = map(tensor, (obs, actions, next_obs, rewards, terminated))
 
-    def losses(idx: th.Tensor) -> dict[str, th.Tensor]:
-        out = {"dynamics": dynamics.loss(t_obs[idx], t_act[idx], t_next[idx])}
+    def losses(idx: th.Tensor, dynamics_idx: th.Tensor | None = None) -> dict[str, th.Tensor]:
+        # The ensemble trains on its own (n_members, batch) bootstrapped indices, the others on idx.
+        d_idx = idx if dynamics_idx is None else dynamics_idx
+        out = {"dynamics": dynamics.loss(t_obs[d_idx], t_act[d_idx], t_next[d_idx])}
         if reward_model is not None:
             out["reward"] = reward_model.loss(t_obs[idx], t_act[idx], t_next[idx], t_rew[idx])
         if termination_model is not None:
@@ -95,6 +126,7 @@ def fit_transition_models(
     for model in models:
         model.train()
     train_idx_t = th.as_tensor(train_idx, device=device)
+    bootstrap = bootstrap_indices(train_idx_t, dynamics.n_members) if isinstance(dynamics, ProbabilisticEnsemble) else None
     batch = min(batch_size, len(train_idx))
     # Batch normalisation cannot train on a single sample.
     can_train = batch >= 2 or not any(isinstance(m, nn.BatchNorm1d) for m in dynamics.modules())
@@ -102,7 +134,7 @@ def fit_transition_models(
     n_steps = 0
     for _ in range(gradient_steps if can_train else 0):
         idx = train_idx_t[th.randint(len(train_idx), (batch,), device=device)]
-        parts = losses(idx)
+        parts = losses(idx, None if bootstrap is None else ensemble_minibatch(bootstrap, batch))
         loss = sum(parts.values(), th.zeros((), device=device))
         if not th.isfinite(loss):
             if on_skip is not None:
@@ -122,6 +154,14 @@ def fit_transition_models(
     logs["model/n_terminal"] = n_terminal
     if len(val_idx) > 0:
         with th.no_grad():
-            for key, val_loss in losses(th.as_tensor(val_idx, device=device)).items():
+            val_t = th.as_tensor(val_idx, device=device)
+            for key, val_loss in losses(val_t).items():
                 logs[f"model/{key}_val_loss"] = val_loss.item()
+            if isinstance(dynamics, ProbabilisticEnsemble):
+                logs["model/dynamics_val_nll"] = dynamics.nll(t_obs[val_t], t_act[val_t], t_next[val_t]).mean().item()
+                logs["model/dynamics_val_loss"] = dynamics.mean_mse(t_obs[val_t], t_act[val_t], t_next[val_t]).item()
+    if isinstance(dynamics, ProbabilisticEnsemble):
+        with th.no_grad():
+            spread_idx = th.as_tensor(val_idx if len(val_idx) > 0 else train_idx[:10_000], device=device)
+            logs["model/ensemble_spread"] = dynamics.spread(t_obs[spread_idx], t_act[spread_idx]).item()
     return logs
