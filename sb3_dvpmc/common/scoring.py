@@ -9,6 +9,13 @@ TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 
 OBJECTIVES = ("value", "reward_value")
 
+#: ``fn(obs, scaled_action) -> next_obs`` on raw observations.
+DynamicsFn = Callable[[th.Tensor, th.Tensor], th.Tensor]
+
+#: ``factory(batch_size) -> dynamics_fn`` for one scoring call of ``batch_size`` rows (particles),
+#: e.g. :meth:`~sb3_dvpmc.common.ensemble.ProbabilisticEnsemble.make_propagator`.
+PropagatorFactory = Callable[[int], DynamicsFn]
+
 
 class TrajectoryScorer:
     """
@@ -25,12 +32,28 @@ class TrajectoryScorer:
       the discounted predicted return with the value of the last state as terminal value (the form of
       seed 001, Eq. 6), cut at predicted terminations.
 
+    With ``n_particles`` :math:`P > 1` every action sequence is imagined by :math:`P` particles (one
+    batch row each, propagated by ``propagator``, e.g. PETS trajectory sampling through a
+    probabilistic ensemble), each with its own survival :math:`c_t` and return :math:`J_p`, and the
+    sequence scores :math:`\\bar J - \\lambda \\operatorname{std}_p(J_p)` with :math:`\\bar J` the mean
+    over particles and :math:`\\lambda` = ``uncertainty_penalty``: the uncertainty-aware objective
+    :math:`\\mathbb E[R] - \\lambda \\operatorname{Var}[R]` of seed 002 (Sec. 9, Eq. 7) with the
+    standard deviation in place of the variance, so that :math:`\\lambda` is unitless (the penalty is
+    in units of return). The standard deviation is the population one (divides by :math:`P`).
+    ``n_particles=1`` and ``uncertainty_penalty=0`` is the single-trajectory score exactly.
+
     :param dynamics_fn: ``(obs, scaled_action) -> next_obs`` on raw observations.
     :param value_fn: ``obs -> value``.
     :param reward_fn: ``(obs, scaled_action, next_obs) -> reward``; required for ``"reward_value"``.
     :param termination_fn: ``(obs, scaled_action, next_obs) -> probability of termination`` or ``None``.
     :param objective: ``"value"`` or ``"reward_value"``.
     :param gamma: Discount factor.
+    :param n_particles: Particles per action sequence, at least 1.
+    :param uncertainty_penalty: :math:`\\lambda \\geq 0`, weight of the standard deviation of the
+        particles' returns.
+    :param propagator: ``factory(batch_size) -> (obs, scaled_action) -> next_obs``, called once per
+        scoring call with ``batch_size = n_envs * population * n_particles``; rows are ordered
+        env-major, then sequence, then particle. ``None``: ``dynamics_fn`` propagates every row.
     """
 
     def __init__(
@@ -41,12 +64,22 @@ class TrajectoryScorer:
         termination_fn: TransitionFn | None,
         objective: str,
         gamma: float,
+        n_particles: int = 1,
+        uncertainty_penalty: float = 0.0,
+        propagator: PropagatorFactory | None = None,
     ) -> None:
         if objective not in OBJECTIVES:
             raise ValueError(f"Unknown objective={objective!r}; supported objectives: {list(OBJECTIVES)}")
         if objective == "reward_value" and reward_fn is None:
             raise ValueError("objective='reward_value' needs a reward function or a learned reward model")
+        if isinstance(n_particles, bool) or not isinstance(n_particles, int) or n_particles < 1:
+            raise ValueError(f"Invalid n_particles={n_particles!r}: it must be an integer >= 1")
+        if not uncertainty_penalty >= 0.0:
+            raise ValueError(f"Invalid uncertainty_penalty={uncertainty_penalty!r}: it must be >= 0")
         self.dynamics_fn = dynamics_fn
+        self.n_particles = n_particles
+        self.uncertainty_penalty = uncertainty_penalty
+        self.propagator = propagator
         self.value_fn = value_fn
         self.reward_fn = reward_fn
         self.termination_fn = termination_fn
@@ -55,16 +88,21 @@ class TrajectoryScorer:
 
     def __call__(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         n_envs, population, horizon, action_dim = actions.shape
-        batch = n_envs * population
-        # All samples of all envs form one batch: one model call per horizon step.
-        state = obs.unsqueeze(1).expand(n_envs, population, obs.shape[-1]).reshape(batch, obs.shape[-1])
+        n_particles = self.n_particles
+        batch = n_envs * population * n_particles
+        # All particles of all samples of all envs form one batch: one model call per horizon step.
+        obs_dim = obs.shape[-1]
+        state = obs.reshape(n_envs, 1, 1, obs_dim).expand(n_envs, population, n_particles, obs_dim).reshape(batch, obs_dim)
+        if n_particles > 1:
+            actions = actions.unsqueeze(2).expand(n_envs, population, n_particles, horizon, action_dim)
         actions = actions.reshape(batch, horizon, action_dim)
+        dynamics_fn = self.dynamics_fn if self.propagator is None else self.propagator(batch)
         alive = th.ones(batch, device=obs.device)
         score = th.zeros(batch, device=obs.device)
         discount = 1.0
         for t in range(horizon):
             action = actions[:, t]
-            next_state = self.dynamics_fn(state, action)
+            next_state = dynamics_fn(state, action)
             if self.objective == "reward_value":
                 assert self.reward_fn is not None
                 score = score + discount * alive * self.reward_fn(state, action, next_state)
@@ -76,4 +114,10 @@ class TrajectoryScorer:
             state = next_state
         if self.objective == "reward_value":
             score = score + discount * alive * self.value_fn(state)
-        return score.reshape(n_envs, population)
+        if n_particles == 1 and self.uncertainty_penalty == 0.0:
+            return score.reshape(n_envs, population)
+        returns = score.reshape(n_envs, population, n_particles)
+        mean = returns.mean(dim=-1)
+        if self.uncertainty_penalty == 0.0:
+            return mean
+        return mean - self.uncertainty_penalty * returns.std(dim=-1, correction=0)
