@@ -29,16 +29,19 @@ def predictive_model(model: Any) -> Any:
     The learned one-step predictive model of a trained agent.
 
     :param model: A trained algorithm whose policy holds a
-        :class:`~sb3_dvpmc.common.models.PredictiveModel` (DVPMC).
+        :class:`~sb3_dvpmc.common.models.PredictiveModel` or a
+        :class:`~sb3_dvpmc.common.ensemble.ProbabilisticEnsemble` (DVPMC); an ensemble is diagnosed
+        through its deterministic prediction, the mean over its members of their predicted means.
     :raises ValueError: If the agent has none.
     """
+    from sb3_dvpmc.common.ensemble import ProbabilisticEnsemble
     from sb3_dvpmc.common.models import PredictiveModel
 
     dynamics = getattr(getattr(model, "policy", None), "dynamics", None)
-    if not isinstance(dynamics, PredictiveModel):
+    if not isinstance(dynamics, (PredictiveModel, ProbabilisticEnsemble)):
         raise ValueError(
-            f"{type(model).__name__} has no learned predictive model to diagnose; "
-            "supported: agents whose policy has a PredictiveModel as `dynamics` (DVPMC)."
+            f"{type(model).__name__} has no learned predictive model to diagnose; supported: agents whose "
+            "policy has a PredictiveModel or a ProbabilisticEnsemble as `dynamics` (DVPMC)."
         )
     return dynamics
 

@@ -22,6 +22,7 @@ from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
 from sb3_dvpmc.common.buffer_utils import buffer_transitions
+from sb3_dvpmc.common.ensemble import check_ensemble_settings
 from sb3_dvpmc.common.goals import GoalReward, check_goal_env, check_goal_spaces, flatten_goal_obs, is_goal_based
 from sb3_dvpmc.common.model_fitting import fit_transition_models, validation_split
 from sb3_dvpmc.common.planners import PLANNERS, make_planner
@@ -87,6 +88,17 @@ class DVPMC(OffPolicyAlgorithm):
     :param termination_fn: Known termination ``fn(obs, action, next_obs) -> (batch,)`` (bool or
         probability); used instead of the learned termination model.
     :param learn_termination: Learn a termination classifier on the ``terminated`` flags.
+    :param dynamics_model: The predictive model: ``"deterministic"`` (default, one MLP trained with
+        the MSE, as in the seed) or ``"ensemble"`` (a probabilistic ensemble trained with the
+        Gaussian NLL on bootstrap resamples, whose imagined trajectories are PETS particles; see
+        ``docs/dvpmc.md``, section Models).
+    :param ensemble_kwargs: Settings of ``dynamics_model="ensemble"`` (refused otherwise), a dict with
+        the keys ``n_members`` (5, members of the ensemble), ``n_particles`` (20, particles imagined
+        per action sequence; a multiple of ``n_members`` gives every sequence the same mix of members),
+        ``propagation`` (``"tsinf"``: a particle keeps its member for the whole horizon; ``"ts1"``:
+        it is handed to a new member at every step; ``"mean"``: no sampling, the mean over members)
+        and ``uncertainty_penalty`` (0.0, lambda of the score mean - lambda * std over the particles'
+        returns). Planning costs about ``n_particles`` times the deterministic model's.
     :param policy_kwargs: Additional arguments of the policy (network sizes, ``batch_norm``, ...).
     :param stats_window_size: Window size for the rollout logging.
     :param tensorboard_log: The log location for TensorBoard (if None, no logging).
@@ -130,6 +142,8 @@ class DVPMC(OffPolicyAlgorithm):
         reward_fn: TransitionFn | None = None,
         termination_fn: TransitionFn | None = None,
         learn_termination: bool = True,
+        dynamics_model: str = "deterministic",
+        ensemble_kwargs: dict[str, Any] | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -154,6 +168,14 @@ class DVPMC(OffPolicyAlgorithm):
             tau=tau,
             planner_kwargs=dict(planner_kwargs or {}),
         )
+        try:
+            ensemble_settings = check_ensemble_settings(dynamics_model, ensemble_kwargs)
+        except ValueError as error:
+            raise ValueError(f"Invalid DVPMC hyperparameter: {error}") from error
+        if dynamics_model == "ensemble" and (policy_kwargs or {}).get("batch_norm"):
+            raise ValueError(
+                "Invalid DVPMC hyperparameter: policy_kwargs batch_norm=True is not supported with dynamics_model='ensemble'"
+            )
         # Unsupported spaces fail with DVPMC's message, before SB3's own checks. Not when loading
         # (``_init_setup_model=False``): the saved spaces were checked when the model was built, and
         # SB3's ``load`` checks the new env against them (the buffer class only arrives afterwards).
@@ -207,6 +229,8 @@ class DVPMC(OffPolicyAlgorithm):
         self.reward_fn = reward_fn
         self.termination_fn = termination_fn
         self.learn_termination = learn_termination
+        self.dynamics_model = dynamics_model
+        self.ensemble_kwargs = ensemble_settings or None
 
         self._last_model_fit_step = -1
         self._episodes_since_model_fit = 0
@@ -281,6 +305,7 @@ class DVPMC(OffPolicyAlgorithm):
             )
 
     def _setup_model(self) -> None:
+        self.policy_kwargs.update(dynamics_model=self.dynamics_model, ensemble_kwargs=self.ensemble_kwargs)
         self.policy_kwargs.update(
             dict(
                 gamma=self.gamma,

@@ -1,5 +1,6 @@
 """Policy of DVPMC: the learned models plus the planner that acts through them."""
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -9,6 +10,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
+from sb3_dvpmc.common.ensemble import ProbabilisticEnsemble, check_ensemble_settings
 from sb3_dvpmc.common.goals import check_goal_spaces, flatten_goal_obs, goal_dims
 from sb3_dvpmc.common.models import PredictiveModel, RewardModel, TerminationModel, ValueModel
 from sb3_dvpmc.common.planners import BasePlanner, make_planner
@@ -51,6 +53,13 @@ class DVPMCPolicy(BasePolicy):
         probabilities; replaces the learned termination model.
     :param learn_termination: Learn a termination classifier when no ``termination_fn`` is given.
     :param planner_seed: Seed of the planner's generator for deterministic predictions.
+    :param dynamics_model: ``"deterministic"`` (a :class:`~sb3_dvpmc.common.models.PredictiveModel`)
+        or ``"ensemble"`` (a :class:`~sb3_dvpmc.common.ensemble.ProbabilisticEnsemble` with PETS
+        trajectory sampling; its members use ``dynamics_net_arch``).
+    :param ensemble_kwargs: Settings of the ensemble, only with ``dynamics_model="ensemble"``:
+        ``n_members`` (5), ``n_particles`` (20, particles per action sequence), ``propagation``
+        (``"tsinf"``, ``"ts1"`` or ``"mean"``) and ``uncertainty_penalty`` (0.0, the weight of the
+        standard deviation of the particles' returns).
     :param optimizer_class: Optimiser class (Adam by default).
     :param optimizer_kwargs: Extra keyword arguments of the optimisers.
     :param normalize_images: Unused (images are not supported), kept for SB3's interface.
@@ -78,6 +87,8 @@ class DVPMCPolicy(BasePolicy):
         termination_fn: TransitionFn | None = None,
         learn_termination: bool = True,
         planner_seed: int = 0,
+        dynamics_model: str = "deterministic",
+        ensemble_kwargs: dict[str, Any] | None = None,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         normalize_images: bool = False,
@@ -93,6 +104,10 @@ class DVPMCPolicy(BasePolicy):
         if objective not in OBJECTIVES:
             raise ValueError(f"Unknown objective={objective!r}; supported objectives: {list(OBJECTIVES)}")
         assert isinstance(action_space, spaces.Box)
+        self.dynamics_model = dynamics_model
+        self.ensemble_kwargs = check_ensemble_settings(dynamics_model, ensemble_kwargs)
+        if dynamics_model == "ensemble" and batch_norm:
+            raise ValueError("batch_norm=True is not supported with dynamics_model='ensemble'; use batch_norm=False.")
         # The seed's flag g: the algorithm only lets goal-based Dict spaces through with HerReplayBuffer.
         self.goal_based = isinstance(observation_space, spaces.Dict)
         fixed_dim = 0
@@ -129,7 +144,13 @@ class DVPMCPolicy(BasePolicy):
         self._action_low = th.as_tensor(action_space.low, dtype=th.float32)
         self._action_high = th.as_tensor(action_space.high, dtype=th.float32)
 
-        self.dynamics = PredictiveModel(obs_dim, action_dim, self.dynamics_net_arch, activation_fn, batch_norm, fixed_dim)
+        self.dynamics: PredictiveModel | ProbabilisticEnsemble
+        if dynamics_model == "ensemble":
+            self.dynamics = ProbabilisticEnsemble(
+                obs_dim, action_dim, self.dynamics_net_arch, activation_fn, fixed_dim, self.ensemble_kwargs["n_members"]
+            )
+        else:
+            self.dynamics = PredictiveModel(obs_dim, action_dim, self.dynamics_net_arch, activation_fn, batch_norm, fixed_dim)
         self.value = ValueModel(obs_dim, self.value_net_arch, activation_fn, normalize_input=self.goal_based)
         self.value_target = ValueModel(obs_dim, self.value_net_arch, activation_fn, normalize_input=self.goal_based)
         self.value_target.load_state_dict(self.value.state_dict())
@@ -173,6 +194,8 @@ class DVPMCPolicy(BasePolicy):
                 termination_fn=self.termination_fn,
                 learn_termination=self.learn_termination,
                 planner_seed=self.planner_seed,
+                dynamics_model=self.dynamics_model,
+                ensemble_kwargs=dict(self.ensemble_kwargs) or None,
                 optimizer_class=self.optimizer_class,
                 optimizer_kwargs=self.optimizer_kwargs,
                 lr_schedule=self._dummy_schedule,
@@ -191,8 +214,13 @@ class DVPMCPolicy(BasePolicy):
         low, high = self._action_low.to(scaled_action.device), self._action_high.to(scaled_action.device)
         return low + 0.5 * (scaled_action + 1.0) * (high - low)
 
-    def make_scorer(self) -> TrajectoryScorer:
-        """The trajectory scorer for the current models and settings."""
+    def make_scorer(self, generator: th.Generator | None = None) -> TrajectoryScorer:
+        """
+        The trajectory scorer for the current models and settings.
+
+        :param generator: Generator of the ensemble's random numbers (member draws of TS-1, sampling
+            noise); ``None``: torch's global generator. Unused by the deterministic model.
+        """
         reward_fn: TransitionFn | None
         if self.goal_based:
             reward_fn = self.goal_reward
@@ -224,6 +252,23 @@ class DVPMCPolicy(BasePolicy):
             def termination_fn(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
                 return model(next_obs)
 
+        if isinstance(self.dynamics, ProbabilisticEnsemble):
+            ensemble, settings = self.dynamics, self.ensemble_kwargs
+
+            def propagator(batch_size: int) -> Callable[[th.Tensor, th.Tensor], th.Tensor]:
+                return ensemble.make_propagator(batch_size, settings["propagation"], generator)
+
+            return TrajectoryScorer(
+                self.dynamics,
+                self.value,
+                reward_fn,
+                termination_fn,
+                self.objective,
+                self.gamma,
+                n_particles=settings["n_particles"],
+                uncertainty_penalty=settings["uncertainty_penalty"],
+                propagator=propagator,
+            )
         return TrajectoryScorer(self.dynamics, self.value, reward_fn, termination_fn, self.objective, self.gamma)
 
     def plan(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
@@ -232,7 +277,7 @@ class DVPMCPolicy(BasePolicy):
         if deterministic:
             generator = th.Generator(device=obs.device)
             generator.manual_seed(self.planner_seed)
-        return self.planner.plan(obs, self.make_scorer(), generator=generator)
+        return self.planner.plan(obs, self.make_scorer(generator=generator), generator=generator)
 
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)
