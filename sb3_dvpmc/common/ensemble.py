@@ -118,8 +118,9 @@ class ProbabilisticEnsemble(nn.Module):
     for the normalised state difference. The log-variance head is softly clamped between learned
     bounds, :math:`\\log\\sigma^2 \\leftarrow b_{max} - \\operatorname{softplus}(b_{max} - \\log\\sigma^2)`, then
     :math:`\\log\\sigma^2 \\leftarrow b_{min} + \\operatorname{softplus}(\\log\\sigma^2 - b_{min})`, so the
-    variance cannot explode or vanish away from the data; :meth:`loss` adds
-    ``bound_coef * (sum(b_max) - sum(b_min))`` so the bounds tighten around the variances seen.
+    variance cannot explode or vanish away from the data (the result lies in
+    :math:`[b_{min}, b_{max} + \\log(1 + e^{-(b_{max} - b_{min})})]`, a margin of 5e-5 for the initial bounds);
+    :meth:`loss` adds ``bound_coef * (sum(b_max) - sum(b_min))`` so the bounds tighten around the variances seen.
 
     Same interface as :class:`~sb3_dvpmc.common.models.PredictiveModel` where it makes sense:
     ``forward(obs, action)`` is the deterministic prediction (the mean over the members of their
