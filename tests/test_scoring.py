@@ -238,3 +238,157 @@ def test_deterministic_planning_uses_planner_seed_not_global_rng():
     np.testing.assert_array_equal(first, policy.predict(obs)[0])
     policy.planner.reset()
     assert not np.allclose(first, policy.predict(obs)[0])
+
+
+# ------------------------------------------------------------------ particles and the uncertainty penalty
+
+
+def legacy_score(scorer: TrajectoryScorer, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    """The single-trajectory scorer as it was before particles existed, step for step."""
+    n_envs, population, horizon, action_dim = actions.shape
+    batch = n_envs * population
+    state = obs.unsqueeze(1).expand(n_envs, population, obs.shape[-1]).reshape(batch, obs.shape[-1])
+    actions = actions.reshape(batch, horizon, action_dim)
+    alive = th.ones(batch)
+    score = th.zeros(batch)
+    discount = 1.0
+    for t in range(horizon):
+        action = actions[:, t]
+        next_state = scorer.dynamics_fn(state, action)
+        if scorer.objective == "reward_value":
+            score = score + discount * alive * scorer.reward_fn(state, action, next_state)
+        if scorer.termination_fn is not None:
+            alive = alive * (1.0 - scorer.termination_fn(state, action, next_state).float().clamp(0.0, 1.0))
+        if scorer.objective == "value":
+            score = score + discount * alive * scorer.value_fn(next_state)
+        discount *= scorer.gamma
+        state = next_state
+    if scorer.objective == "reward_value":
+        score = score + discount * alive * scorer.value_fn(state)
+    return score.reshape(n_envs, population)
+
+
+@pytest.mark.parametrize("objective", ["reward_value", "value"])
+def test_one_particle_without_penalty_is_bit_identical_to_the_old_scorer(objective):
+    policy = make_policy(objective, planner_kwargs={"horizon": 4})
+    policy.set_training_mode(False)
+    rng = np.random.default_rng(0)
+    policy.dynamics.obs_normalizer.set_from_data(rng.normal(size=(100, 3)))
+    policy.dynamics.delta_normalizer.set_from_data(0.1 * rng.normal(size=(100, 3)))
+    policy.termination_seen.fill_(True)
+    scorer = policy.make_scorer()
+    assert scorer.n_particles == 1 and scorer.uncertainty_penalty == 0.0 and scorer.propagator is None
+    gen = th.Generator().manual_seed(1)
+    obs, actions = th.randn(2, 3, generator=gen), th.rand(2, 16, 4, 2, generator=gen) * 2 - 1
+    with th.no_grad():
+        assert th.equal(scorer(obs, actions), legacy_score(scorer, obs, actions))
+        # Identical particles of a deterministic model: the mean is the single score, the std zero.
+        many = TrajectoryScorer(
+            scorer.dynamics_fn, scorer.value_fn, scorer.reward_fn, scorer.termination_fn, objective, scorer.gamma, 5, 2.0
+        )
+        th.testing.assert_close(many(obs, actions), scorer(obs, actions))
+
+
+def spread_propagator(n_particles: int):
+    """s' = s + a + a * offset_k for particle k: particles agree when a = 0 and disagree otherwise."""
+    offsets = th.linspace(-1.0, 1.0, n_particles)
+
+    def factory(batch_size: int):
+        particle = th.arange(batch_size) % n_particles  # rows are env, then sequence, then particle
+
+        def fn(obs, action):
+            return obs + action + action * offsets[particle].unsqueeze(-1)
+
+        return fn
+
+    return factory
+
+
+def test_penalty_lowers_sequences_whose_particles_disagree():
+    n_particles, penalty = 4, 0.7
+
+    def reward_of_state(obs, action, next_obs):
+        return next_obs[:, 0]
+
+    def zero_value(obs):
+        return th.zeros(obs.shape[0])
+
+    def make(lam: float) -> TrajectoryScorer:
+        return TrajectoryScorer(
+            dynamics, zero_value, reward_of_state, None, "reward_value", 1.0, n_particles, lam, spread_propagator(n_particles)
+        )
+
+    # Sequence 0 moves (particles spread out), sequence 1 stays (particles agree); both from s = 0.
+    actions = th.tensor([[[[1.0], [1.0]], [[0.0], [0.0]]]])
+    obs = th.zeros(1, 1)
+    offsets = th.linspace(-1.0, 1.0, n_particles)
+    returns = (1.0 + offsets) + 2.0 * (1.0 + offsets)  # s_1 + s_2 per particle
+    with th.no_grad():
+        plain, penalised = make(0.0)(obs, actions), make(penalty)(obs, actions)
+    assert plain.shape == penalised.shape == (1, 2)
+    th.testing.assert_close(plain[0], th.stack([returns.mean(), th.tensor(0.0)]))
+    expected = returns.mean() - penalty * returns.std(correction=0)
+    th.testing.assert_close(penalised[0, 0], expected)
+    th.testing.assert_close(penalised[0, 1], th.tensor(0.0))
+    assert penalised[0, 0] < plain[0, 0]
+
+
+def test_termination_is_weighted_per_particle():
+    # Particle 0 of every sequence reaches s >= 0.5 and terminates; particle 1 goes the other way.
+    def factory(batch_size: int):
+        sign = 1.0 - 2.0 * (th.arange(batch_size) % 2).float()
+
+        def fn(obs, action):
+            return obs + sign.unsqueeze(-1) * action
+
+        return fn
+
+    actions = [1.0, 1.0, 1.0]
+    scorer = TrajectoryScorer(
+        dynamics, value, reward, terminate_at_or_above(0.5), "reward_value", GAMMA, n_particles=2, propagator=factory
+    )
+    _, rewards_up = rollout(0.0, actions)
+    # The falling particle moves by -a but its reward still sees the action a = 1.
+    states_down = [0.0, -1.0, -2.0, -3.0]
+    rewards_down = [states_down[t] + 2.0 + states_down[t + 1] ** 2 / 10.0 for t in range(3)]
+    up = rewards_up[0]  # terminates on its first transition
+    down = sum(GAMMA**t * r for t, r in enumerate(rewards_down)) + GAMMA**3 * (3.0 * states_down[-1] - 1.0)
+    assert score(scorer, 0.0, actions) == pytest.approx((up + down) / 2.0, rel=1e-5)
+
+
+def test_scorer_rejects_bad_particle_settings():
+    with pytest.raises(ValueError, match="n_particles=0"):
+        TrajectoryScorer(dynamics, value, reward, None, "reward_value", GAMMA, n_particles=0)
+    with pytest.raises(ValueError, match="uncertainty_penalty=-1"):
+        TrajectoryScorer(dynamics, value, reward, None, "reward_value", GAMMA, uncertainty_penalty=-1.0)
+
+
+@pytest.mark.parametrize("propagation", ["ts1", "tsinf", "mean"])
+def test_ensemble_scorer_is_batched_and_reproducible_with_a_generator(propagation):
+    policy = make_policy(
+        planner_kwargs={"horizon": 3},
+        dynamics_model="ensemble",
+        ensemble_kwargs={"n_members": 3, "n_particles": 6, "propagation": propagation, "uncertainty_penalty": 0.5},
+    )
+    policy.set_training_mode(False)
+    calls = []
+    original = policy.dynamics.member_forward
+
+    def counting(obs, action):
+        calls.append(obs.shape)
+        return original(obs, action)
+
+    policy.dynamics.member_forward = counting
+    obs = th.randn(2, 3)
+    actions = th.rand(2, 10, 3, 2) * 2 - 1
+    with th.no_grad():
+        first = policy.make_scorer(generator=th.Generator().manual_seed(0))(obs, actions)
+        second = policy.make_scorer(generator=th.Generator().manual_seed(0))(obs, actions)
+        other = policy.make_scorer(generator=th.Generator().manual_seed(1))(obs, actions)
+    assert first.shape == (2, 10) and th.isfinite(first).all()
+    assert len(calls) == 3 * 3  # one batched model call per horizon step
+    rows = 2 * 10 * 6
+    expected_shape = (3, rows) if propagation == "mean" else (3, rows // 3)
+    assert all(tuple(shape[:2]) == expected_shape for shape in calls)
+    th.testing.assert_close(first, second)
+    assert th.allclose(first, other) == (propagation == "mean")
