@@ -161,3 +161,22 @@ def test_save_refuses_inf_in_normaliser(tmp_path):
 def test_unknown_or_duplicated_planner_kwargs_are_named(planner_kwargs):
     with pytest.raises(ValueError, match="planner_kwargs.*unknown keys"):
         DVPMC("MlpPolicy", "Pendulum-v1", planner_kwargs=planner_kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"dynamics_model": "gp"}, r"dynamics_model='gp'.*'deterministic', 'ensemble'"),
+        ({"ensemble_kwargs": {"n_members": 3}}, r"ensemble_kwargs.*only apply to dynamics_model='ensemble'"),
+        ({"dynamics_model": "ensemble", "ensemble_kwargs": {"n_members": 0}}, r"n_members=0.*>= 1"),
+        ({"dynamics_model": "ensemble", "ensemble_kwargs": {"n_particles": 0}}, r"n_particles=0.*>= 1"),
+        ({"dynamics_model": "ensemble", "ensemble_kwargs": {"propagation": "ts"}}, r"propagation='ts'.*'ts1', 'tsinf'"),
+        ({"dynamics_model": "ensemble", "ensemble_kwargs": {"uncertainty_penalty": -1.0}}, r"uncertainty_penalty=-1\.0"),
+        ({"dynamics_model": "ensemble", "ensemble_kwargs": {"particles": 4}}, r"Unknown ensemble_kwargs keys \['particles'\]"),
+        ({"dynamics_model": "ensemble", "policy_kwargs": {"batch_norm": True}}, r"batch_norm=True.*ensemble"),
+    ],
+)
+def test_invalid_ensemble_settings_are_rejected_before_any_env_is_built(kwargs, match):
+    # An env id that does not exist: building it would fail with gymnasium's error instead.
+    with pytest.raises(ValueError, match=r"Invalid DVPMC hyperparameter.*" + match):
+        DVPMC("MlpPolicy", "NoSuchEnv-v0", **kwargs)

@@ -376,3 +376,45 @@ def test_cuda_device_plans_on_gpu(tmp_path):
     loaded = DVPMC.load(tmp_path / "cuda_model.zip", device="cuda")
     before = model.predict(obs, deterministic=True)[0]
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], before, atol=1e-5)
+
+
+# ------------------------------------------------------------------------ probabilistic ensemble
+
+
+def test_ensemble_dvpmc_learns_predicts_and_round_trips(tmp_path):
+    ensemble_kwargs = {"n_members": 3, "n_particles": 6, "propagation": "ts1", "uncertainty_penalty": 0.5}
+    kwargs = tiny_kwargs(learning_starts=100, population_size=16, n_elites=4, dynamics_model="ensemble")
+    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, ensemble_kwargs=ensemble_kwargs, **kwargs)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(300, log_interval=1)
+    assert model.num_timesteps == 300 and model._n_model_fits >= 3
+    rows = read_progress(tmp_path)
+    for key in ("model/dynamics_loss", "model/dynamics_val_loss", "model/dynamics_val_nll", "model/ensemble_spread"):
+        values = logged_values(rows, key)
+        assert values and all(np.isfinite(values)), key
+    assert logged_values(rows, "model/ensemble_spread")[-1] > 0.0  # the members differ
+
+    env = gym.make("InvertedPendulum-v5")
+    obs = sample_observations(env, 4, seed=3)
+    actions, _ = model.predict(obs, deterministic=True)
+    check_actions(actions, env.action_space, (4, 1))
+
+    model.save(tmp_path / "ensemble.zip")
+    loaded = DVPMC.load(tmp_path / "ensemble.zip")
+    assert loaded.dynamics_model == "ensemble"
+    assert loaded.policy.ensemble_kwargs == ensemble_kwargs
+    assert loaded.policy.dynamics.n_members == 3
+    model_state = model.policy.planner.get_state()
+    try:
+        for o in obs:
+            a1, _ = model.predict(o, deterministic=True)
+            a2, _ = loaded.predict(o, deterministic=True)
+            np.testing.assert_allclose(a1, a2, atol=1e-6)
+    finally:
+        model.policy.planner.set_state(model_state)
+    # The diagnostic's open-loop predictions run through the ensemble's mean prediction.
+    from sb3_dvpmc.diagnose import open_loop_predictions, predictive_model
+
+    states = sample_observations(env, 6, seed=20)
+    predictions = open_loop_predictions(predictive_model(loaded), states, np.zeros((5, 1), np.float32), horizon=2)
+    assert predictions.shape == (4, 2, 4) and np.all(np.isfinite(predictions))

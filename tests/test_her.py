@@ -214,3 +214,20 @@ def test_reward_fn_on_a_goal_task_is_rejected():
 def test_goal_env_without_her_is_rejected():
     with pytest.raises(ValueError, match="without HerReplayBuffer.*replay_buffer_class=HerReplayBuffer"):
         DVPMC("MultiInputPolicy", PointGoalEnv())
+
+
+def test_ensemble_on_a_goal_task_holds_the_desired_goal():
+    model = point_model(
+        dynamics_model="ensemble", ensemble_kwargs={"n_members": 2, "n_particles": 2}, learning_starts=50
+    )
+    model.learn(120)
+    rng = np.random.default_rng(2)
+    pos, goal = rng.uniform(-0.6, 0.6, (8, 2)).astype(np.float32), rng.uniform(-0.6, 0.6, (8, 2)).astype(np.float32)
+    obs = th.as_tensor(flatten_goal_obs({"observation": pos, "achieved_goal": pos, "desired_goal": goal}))
+    action = th.as_tensor(rng.uniform(-1.0, 1.0, (8, 2)).astype(np.float32))
+    with th.no_grad():
+        for propagation in ("ts1", "tsinf", "mean"):
+            predicted = model.policy.dynamics.make_propagator(8, propagation)(obs, action).numpy()
+            assert np.array_equal(predicted[:, 4:], goal)  # the desired goal is held fixed exactly
+    actions, _ = model.predict(model.env.reset(), deterministic=True)
+    assert actions.shape == (1, 2) and np.all(np.abs(actions) <= 1.0)
