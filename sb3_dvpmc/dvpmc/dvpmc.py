@@ -91,7 +91,7 @@ class DVPMC(OffPolicyAlgorithm):
     :param dynamics_model: The predictive model: ``"deterministic"`` (default, one MLP trained with
         the MSE, as in the seed) or ``"ensemble"`` (a probabilistic ensemble trained with the
         Gaussian NLL on bootstrap resamples, whose imagined trajectories are PETS particles; see
-        ``docs/dvpmc.md``, section Models).
+        ``docs/dvpmc.md``, section "Deterministic model or probabilistic ensemble").
     :param ensemble_kwargs: Settings of ``dynamics_model="ensemble"`` (refused otherwise), a dict with
         the keys ``n_members`` (5, members of the ensemble), ``n_particles`` (20, particles imagined
         per action sequence; a multiple of ``n_members`` gives every sequence the same mix of members),
