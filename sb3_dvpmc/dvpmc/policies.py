@@ -72,6 +72,7 @@ class DVPMCPolicy(BasePolicy):
     """
 
     termination_seen: th.Tensor
+    prior_fitted: th.Tensor
 
     def __init__(
         self,
