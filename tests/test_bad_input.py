@@ -79,7 +79,14 @@ def test_her_on_an_env_without_compute_reward_is_rejected():
         ({"n_elites": 0}, r"n_elites=0"),
         ({"n_iterations": 0}, r"n_iterations=0"),
         ({"objective": "reward"}, r"objective='reward'"),
-        ({"planner": "mppi"}, r"planner='mppi'"),
+        ({"planner": "pets"}, r"planner='pets'"),
+        ({"planner": "icem", "population_size": 8, "n_elites": 9}, r"n_elites=9.*population_size=8"),
+        ({"planner": "mppi", "n_iterations": 0}, r"n_iterations=0"),
+        ({"planner": "mppi", "planner_kwargs": {"temperature": 0.0}}, r"temperature=0\.0"),
+        ({"planner": "mppi", "planner_kwargs": {"noise_std": [0.1, -0.2]}}, r"noise_std=\[0\.1, -0\.2\]"),
+        ({"planner": "icem", "planner_kwargs": {"noise_beta": -1.0}}, r"noise_beta=-1\.0"),
+        ({"planner": "icem", "planner_kwargs": {"keep_elites": 2.0}}, r"keep_elites=2\.0"),
+        ({"planner": "icem", "planner_kwargs": {"decay": 0.5}}, r"decay=0\.5"),
         ({"model_train_freq": 0}, r"model_train_freq=0"),
         ({"model_train_freq": "step"}, r"model_train_freq='step'"),
         ({"model_gradient_steps": 0}, r"model_gradient_steps=0"),
@@ -161,3 +168,32 @@ def test_save_refuses_inf_in_normaliser(tmp_path):
 def test_unknown_or_duplicated_planner_kwargs_are_named(planner_kwargs):
     with pytest.raises(ValueError, match="planner_kwargs.*unknown keys"):
         DVPMC("MlpPolicy", "Pendulum-v1", planner_kwargs=planner_kwargs)
+
+
+@pytest.mark.parametrize(
+    "planner, planner_kwargs, match",
+    [
+        ("cem", {"temperature": 1.0}, r"unknown keys \['temperature'\]; 'cem' accepts \['init_std', 'min_std', 'smoothing'\]"),
+        (
+            "mppi",
+            {"init_std": 0.5},
+            r"unknown keys \['init_std'\]; 'mppi' accepts \['noise_std', 'smoothing', 'temperature'\]",
+        ),
+        ("mppi", {"n_elites": 3}, r"unknown keys \['n_elites'\]; 'mppi' accepts"),
+        (
+            "icem",
+            {"temperature": 1.0, "population_size": 8},
+            r"unknown keys \['population_size', 'temperature'\]; 'icem' accepts",
+        ),
+    ],
+)
+def test_planner_kwargs_are_checked_against_the_chosen_planner(planner, planner_kwargs, match):
+    with pytest.raises(ValueError, match=r"Invalid DVPMC hyperparameter planner_kwargs=.*" + match):
+        DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), planner=planner, planner_kwargs=planner_kwargs)
+
+
+def test_mppi_noise_std_per_action_dimension_must_fit_the_action_space():
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), planner="mppi", planner_kwargs={"noise_std": [0.1, 0.3]})
+    assert model.policy.planner.settings()["noise_std"] == [0.1, 0.3]
+    with pytest.raises(ValueError, match=r"noise_std=\[0\.1, 0\.2, 0\.3\].*action_dim=2"):
+        DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), planner="mppi", planner_kwargs={"noise_std": [0.1, 0.2, 0.3]})

@@ -198,6 +198,46 @@ def test_save_load_round_trip_gives_identical_predictions(trained_pendulum):
         model.policy.planner.set_state(model_state)
 
 
+@pytest.mark.parametrize(
+    "planner, planner_kwargs",
+    [("mppi", {"temperature": 0.5, "noise_std": 0.4}), ("icem", {"noise_beta": 2.0, "keep_elites": 0.5})],
+)
+def test_other_planners_learn_predict_and_save(planner, planner_kwargs, tmp_path):
+    model = DVPMC(
+        "MlpPolicy",
+        "InvertedPendulum-v5",
+        seed=0,
+        planner=planner,
+        planner_kwargs=planner_kwargs,
+        **tiny_kwargs(learning_starts=100, model_train_freq=100),
+    )
+    assert type(model.policy.planner).__name__ == {"mppi": "MPPIPlanner", "icem": "ICEMPlanner"}[planner]
+    settings = model.policy.planner.settings()
+    assert settings["population_size"] == 32 and settings["horizon"] == 3 and settings["n_iterations"] == 2
+    assert all(settings[key] == value for key, value in planner_kwargs.items())
+    assert ("n_elites" in settings) == (planner == "icem")  # MPPI has no elites
+    model.learn(300)
+    assert model.num_timesteps == 300 and model._n_model_fits >= 2
+    env = gym.make("InvertedPendulum-v5")
+    obs = sample_observations(env, 3)
+    actions, _ = model.predict(obs, deterministic=True)
+    check_actions(actions, env.action_space, (3, 1))
+
+    model.save(tmp_path / "model.zip")
+    loaded = DVPMC.load(tmp_path / "model.zip")
+    assert loaded.planner == planner and loaded.planner_kwargs == planner_kwargs
+    assert loaded.policy.planner.settings() == model.policy.planner.settings()
+    state, loaded_state = model.policy.planner.get_state(), loaded.policy.planner.get_state()
+    assert state.keys() == loaded_state.keys()
+    if planner == "icem":
+        assert "elites/3" in state  # the kept elites are saved with the warm start
+    assert all(th.equal(state[key], loaded_state[key]) for key in state)
+    for _ in range(2):  # the same deterministic actions, also as the warm start (and iCEM's elites) evolve
+        np.testing.assert_allclose(
+            loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0], atol=1e-6
+        )
+
+
 def test_training_continues_after_load(trained_pendulum):
     model, folder = trained_pendulum
     loaded = DVPMC.load(folder / "model.zip", env=gym.make("Pendulum-v1"))

@@ -1,6 +1,5 @@
 """DVPMC: Deep Value-and-Predictive-Model Control as an SB3 off-policy algorithm."""
 
-import inspect
 import io
 import pathlib
 import time
@@ -24,12 +23,20 @@ from torch.nn import functional as F
 from sb3_dvpmc.common.buffer_utils import buffer_transitions
 from sb3_dvpmc.common.goals import GoalReward, check_goal_env, check_goal_spaces, flatten_goal_obs, is_goal_based
 from sb3_dvpmc.common.model_fitting import fit_transition_models, validation_split
-from sb3_dvpmc.common.planners import PLANNERS, make_planner
+from sb3_dvpmc.common.planners import PLANNERS, check_planner_settings, planner_parameters
 from sb3_dvpmc.common.scoring import OBJECTIVES, TransitionFn
 from sb3_dvpmc.common.utils import check_finite_weights
 from sb3_dvpmc.dvpmc.policies import DVPMCPolicy, MlpPolicy, MultiInputPolicy
 
 SelfDVPMC = TypeVar("SelfDVPMC", bound="DVPMC")
+
+# DVPMC's own planner settings; each planner gets those its constructor accepts (MPPI has no elites).
+_PLANNER_ARGS = ("horizon", "population_size", "n_elites", "n_iterations")
+
+
+def _planner_args(planner: str, values: dict[str, Any]) -> dict[str, Any]:
+    accepted = planner_parameters(planner)
+    return {name: values[name] for name in _PLANNER_ARGS if name in accepted}
 
 
 class DVPMC(OffPolicyAlgorithm):
@@ -69,13 +76,17 @@ class DVPMC(OffPolicyAlgorithm):
         ``HerReplayBuffer`` for goal-based tasks).
     :param replay_buffer_kwargs: Keyword arguments of the replay buffer.
     :param optimize_memory_usage: SB3's memory-efficient replay buffer variant.
-    :param planner: Planner name, one of ``"cem"``.
+    :param planner: Planner name: ``"cem"`` (the seed's), ``"mppi"`` or ``"icem"`` (see
+        :mod:`sb3_dvpmc.common.planners` and ``docs/dvpmc.md``).
     :param objective: Trajectory score, ``"reward_value"`` (default) or ``"value"`` (the seed's).
     :param horizon: Planning horizon H, at least 1.
     :param population_size: Action sequences sampled per planner iteration, at least 1.
-    :param n_elites: Elite sequences of CEM, between 1 and ``population_size``.
+    :param n_elites: Elite sequences of CEM and iCEM, between 1 and ``population_size`` (MPPI has none
+        and ignores it).
     :param n_iterations: Planner iterations per action, at least 1.
-    :param planner_kwargs: Further planner settings (for CEM: ``smoothing``, ``init_std``, ``min_std``).
+    :param planner_kwargs: Further planner settings: for CEM ``smoothing``, ``init_std``, ``min_std``;
+        for MPPI ``temperature``, ``noise_std``, ``smoothing``; for iCEM ``decay``, ``keep_elites``,
+        ``noise_beta``, ``smoothing``, ``init_std``, ``min_std``.
     :param model_train_freq: When to fit the predictive, reward and termination models: an int
         ``N`` (every N env steps) or ``"episode"`` (whenever an episode ended, as in the seed).
     :param model_gradient_steps: Adam steps per model fit.
@@ -233,14 +244,14 @@ class DVPMC(OffPolicyAlgorithm):
         for name in ("model_gradient_steps", "model_batch_size"):
             if not is_int(params[name]) or params[name] < 1:
                 raise bad(name, "it must be an integer >= 1")
-        planner_args = {name: params[name] for name in ("horizon", "population_size", "n_elites", "n_iterations")}
-        accepted = set(inspect.signature(PLANNERS[params["planner"]]).parameters) - {"action_dim"} - set(planner_args)
+        planner_args = _planner_args(params["planner"], params)
+        accepted = planner_parameters(params["planner"]) - set(_PLANNER_ARGS)
         unknown = set(params["planner_kwargs"]) - accepted
         if unknown:
             raise bad("planner_kwargs", f"unknown keys {sorted(unknown)}; {params['planner']!r} accepts {sorted(accepted)}")
         # The planner validates its own settings; building a throwaway one keeps a single set of rules.
         try:
-            make_planner(params["planner"], 1, **planner_args, **params["planner_kwargs"])
+            check_planner_settings(params["planner"], **planner_args, **params["planner_kwargs"])
         except ValueError as error:
             raise ValueError(f"Invalid DVPMC hyperparameter {error}") from error
         freq = params["model_train_freq"]
@@ -287,10 +298,7 @@ class DVPMC(OffPolicyAlgorithm):
                 objective=self.objective,
                 planner=self.planner,
                 planner_kwargs=dict(
-                    horizon=self.horizon,
-                    population_size=self.population_size,
-                    n_elites=self.n_elites,
-                    n_iterations=self.n_iterations,
+                    **_planner_args(self.planner, {name: getattr(self, name) for name in _PLANNER_ARGS}),
                     **self.planner_kwargs,
                 ),
                 model_learning_rate=self.model_learning_rate,

@@ -36,7 +36,7 @@ class DVPMCPolicy(BasePolicy):
     :param lr_schedule: Learning-rate schedule of the value model.
     :param gamma: Discount factor used to score trajectories.
     :param objective: ``"value"`` or ``"reward_value"`` (see :class:`~sb3_dvpmc.common.scoring.TrajectoryScorer`).
-    :param planner: Planner name (``"cem"``).
+    :param planner: Planner name (``"cem"``, ``"mppi"`` or ``"icem"``).
     :param planner_kwargs: Planner settings (``horizon``, ``population_size``, ``n_elites``, ...).
     :param dynamics_net_arch: Hidden layers of the predictive model.
     :param value_net_arch: Hidden layers of the value model.
