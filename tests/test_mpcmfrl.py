@@ -254,6 +254,151 @@ def test_lookahead_with_the_true_lq_model_beats_the_base_policy():
     assert lookahead_return > 0.5 * base_return, (lookahead_return, base_return)
 
 
+PLANNER_SAMPLERS = ["cem", "mppi", "icem"]
+
+
+@pytest.mark.parametrize(
+    "sampler, planner_kwargs",
+    [
+        ("cem", {"init_std": 0.5}),
+        ("mppi", {"temperature": 0.1, "noise_std": 0.5, "n_iterations": 3}),
+        ("icem", {}),
+    ],
+)
+def test_planner_lookahead_with_the_true_lq_model_beats_the_base_policy(sampler, planner_kwargs):
+    """The paper's MPC-CEM baseline (and MPPI, iCEM) on the true LQ model, scored by Eq. 6."""
+    model = MPCMFRL(
+        "MlpPolicy",
+        LQEnv(),
+        base_algo="trpo",
+        seed=0,
+        sampler=sampler,
+        planner_kwargs=planner_kwargs,
+        dynamics_fn=LQEnv.torch_dynamics,
+        reward_fn=LQEnv.torch_reward,
+        **tiny(horizon=5, n_samples=32, n_elites=4),
+    )
+
+    def evaluate() -> float:
+        env = Monitor(LQEnv())
+        env.reset(seed=100)  # the same start states for every evaluation
+        mean, _ = evaluate_policy(model, env, n_eval_episodes=10, deterministic=True)
+        return mean
+
+    planner_return = evaluate()
+    model.sampler, model.planner_kwargs = "uniform", {}
+    uniform_return = evaluate()
+    model.lookahead = False
+    base_return = evaluate()
+    assert base_return < 0 and planner_return < 0
+    # As the policy-guided lookahead (see above): at least half the cost of the untrained policy,
+    # and optimising the sequences does no worse than the same number of uniform samples.
+    assert planner_return > 0.5 * base_return, (planner_return, base_return)
+    assert planner_return >= uniform_return, (planner_return, uniform_return)
+
+
+@pytest.mark.parametrize(
+    "sampler, planner_kwargs",
+    [
+        ("cem", {"init_std": 0.5, "n_iterations": 5, "smoothing": 0.0}),
+        ("mppi", {"temperature": 0.01, "noise_std": 0.5, "n_iterations": 5}),
+        ("icem", {"n_iterations": 5}),
+    ],
+)
+def test_planner_samplers_stay_within_asymmetric_bounds_and_are_deterministic(sampler, planner_kwargs):
+    action_space = spaces.Box(np.array([-2.0, 0.5], np.float32), np.array([-1.0, 3.0], np.float32))
+    dynamics = RecordingDynamics()
+    target = np.array([-1.2, 2.5], np.float32)  # the best action, inside the bounds
+    width = th.as_tensor(action_space.high - action_space.low)
+    model = MPCMFRL(
+        "MlpPolicy",
+        ToyEnv(action_space=action_space),
+        seed=0,
+        sampler=sampler,
+        planner_kwargs=planner_kwargs,
+        terminal_value=False,
+        dynamics_fn=dynamics,
+        # Distance in units of the bounds' width: every action dimension matters alike.
+        reward_fn=lambda obs, action, next_obs: -(((action - th.as_tensor(target)) / width) ** 2).sum(-1),
+        **tiny(horizon=3, n_samples=128, n_elites=16),
+    )
+    obs = np.array([[0.0, 1.0], [3.0, -2.0]], dtype=np.float32)
+    actions, _ = model.predict(obs, deterministic=True)
+    check_actions(actions, action_space, (2, 2))
+    # One batched model call per horizon step and iteration, all sequences of all envs at once.
+    assert len(dynamics.actions) == 3 * 5
+    sampled = th.cat(dynamics.actions).numpy()
+    assert np.all(sampled >= action_space.low - 1e-6) and np.all(sampled <= action_space.high + 1e-6)
+    # The planner optimises Eq. 6: the executed action approaches the best one.
+    np.testing.assert_allclose((actions - target) / width.numpy(), np.zeros((2, 2)), atol=0.1)
+    # Deterministic: the same observation gives the same action at every call (no warm start).
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], actions)
+    single = model.predict(obs[1], deterministic=True)[0]
+    check_actions(single, action_space, (2,))
+    np.testing.assert_array_equal(model.predict(obs[1], deterministic=True)[0], single)
+
+
+def test_score_sequences_is_eq6_on_the_same_path_as_score():
+    known = KnownModel()
+    model = MPCMFRL(
+        "MlpPolicy",
+        ToyEnv(action_space=spaces.Box(-5.0, 5.0, (2,), np.float32)),
+        seed=0,
+        dynamics_fn=known.dynamics,
+        reward_fn=known.reward,
+        **tiny(horizon=3, n_samples=8, n_elites=2, gamma=0.9),
+    )
+    policy = model.policy
+    obs = th.tensor([[0.5, -0.3], [-1.0, 2.0]])
+    with th.no_grad():
+        _, scores = policy.score(obs, th.Generator().manual_seed(0))
+    # The policy's sampled actions, as sequences (n_envs, n_samples, horizon, action_dim) ...
+    sequences = th.stack([call[1] for call in known.calls], dim=1).reshape(2, 8, 3, 2)
+    known.calls.clear()
+    with th.no_grad():
+        sequence_scores = policy.score_sequences(obs, sequences)
+    # ... get the same scores through score_sequences, bit for bit.
+    assert th.equal(sequence_scores, scores)
+    # And by hand (Eq. 6): discounted rewards plus gamma^H V of the last state.
+    state = obs.repeat_interleave(8, dim=0)
+    returns = th.zeros(16)
+    flat = sequences.reshape(16, 3, 2)
+    for step in range(3):
+        next_state = state + 0.5 * flat[:, step]
+        returns += 0.9**step * known.reward(state, flat[:, step], next_state)
+        state = next_state
+    with th.no_grad():
+        returns += 0.9**3 * policy.base_policy.predict_values(state).reshape(-1)
+    np.testing.assert_allclose(sequence_scores.numpy(), returns.reshape(2, 8).numpy(), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="horizon is 3"):
+        policy.score_sequences(obs, sequences[:, :, :2])
+
+
+def test_planner_sampler_settings_are_saved_and_can_change_on_a_trained_model(trained_lq, tmp_path):
+    model = trained_lq
+    obs = np.array([[0.5, -0.5], [0.1, 0.2]], dtype=np.float32)
+    try:
+        model.sampler, model.planner_kwargs = "icem", {"n_iterations": 2, "noise_beta": 1.0}
+        actions, _ = model.predict(obs, deterministic=True)
+        check_actions(actions, model.action_space, (2, 1))
+        planner = model.policy.make_lookahead_planner()
+        assert planner.settings()["n_iterations"] == 2 and planner.settings()["noise_beta"] == 1.0
+        assert planner.settings()["population_size"] == 16 and planner.settings()["n_elites"] == 4
+        model.save(tmp_path / "model.zip")
+        loaded = MPCMFRL.load(tmp_path / "model.zip")
+        assert loaded.sampler == "icem" and loaded.planner_kwargs == {"n_iterations": 2, "noise_beta": 1.0}
+        np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], actions, atol=1e-6)
+        # Changed settings are checked at the next predict().
+        model.planner_kwargs = {"temperature": 1.0}
+        with pytest.raises(ValueError, match=r"planner_kwargs=.*unknown keys \['temperature'\]"):
+            model.predict(obs, deterministic=True)
+        model.sampler = "mppi"
+        check_actions(model.predict(obs, deterministic=True)[0], model.action_space, (2, 1))
+    finally:
+        model.sampler, model.planner_kwargs = "policy", {}
+    check_actions(model.predict(obs, deterministic=True)[0], model.action_space, (2, 1))
+
+
 # ------------------------------------------------------------- learn / predict / save / load
 
 
@@ -676,7 +821,20 @@ def test_invalid_base_algo_is_rejected(base_algo, match):
         ({"n_samples": 8, "n_elites": 9}, r"n_elites=9.*n_samples=8"),
         ({"n_elites": 0}, r"n_elites=0"),
         ({"n_elites": 2.0}, r"n_elites=2\.0"),
-        ({"sampler": "cem"}, r"sampler='cem'"),
+        ({"sampler": "random"}, r"sampler='random'"),
+        ({"sampler": "cem", "planner_kwargs": {"smoothing": 1.0}}, r"smoothing=1\.0"),
+        ({"sampler": "mppi", "planner_kwargs": {"temperature": -1.0}}, r"temperature=-1\.0"),
+        ({"sampler": "icem", "planner_kwargs": {"noise_beta": -2.0}}, r"noise_beta=-2\.0"),
+        (
+            {"sampler": "icem", "planner_kwargs": {"population_size": 8}},
+            r"planner_kwargs=.*unknown keys \['population_size'\]",
+        ),
+        (
+            {"sampler": "mppi", "planner_kwargs": {"n_elites": 2}},
+            r"planner_kwargs=.*unknown keys \['n_elites'\].*'mppi' accepts",
+        ),
+        ({"sampler": "policy", "planner_kwargs": {"n_iterations": 2}}, r"planner_kwargs=.*sampler='policy' does not"),
+        ({"sampler": "cem", "planner_kwargs": [("n_iterations", 2)]}, r"planner_kwargs=.*it must be a dict"),
         ({"selection": "max"}, r"selection='max'"),
         ({"dataset_size": 0}, r"dataset_size=0"),
         ({"dataset_size": -10}, r"dataset_size=-10"),

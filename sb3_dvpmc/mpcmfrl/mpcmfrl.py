@@ -45,7 +45,7 @@ _BASE_PROGRESS = (
 )
 
 # The lookahead settings that can be changed on a trained model (they only affect acting).
-_ACTING = ("horizon", "n_samples", "n_elites", "sampler", "selection", "terminal_value", "lookahead")
+_ACTING = ("horizon", "n_samples", "n_elites", "sampler", "selection", "terminal_value", "lookahead", "planner_kwargs")
 
 
 class _MPCMFRLCallback(BaseCallback):
@@ -132,8 +132,9 @@ class MPCMFRL(BaseAlgorithm):
     ``predict()`` (and so ``EvalCallback`` and ``evaluate_policy``) acts by lookahead; set
     ``model.lookahead = False`` to act with the plain base policy (MF(S)/MF(D) in the paper).
     The acting settings (``horizon``, ``n_samples``, ``n_elites``, ``sampler``, ``selection``,
-    ``terminal_value``, ``lookahead``) can be changed on a trained model, which is how the paper's
-    ablations are evaluated on one training run.
+    ``terminal_value``, ``lookahead``, ``planner_kwargs``) can be changed on a trained model, which is
+    how the paper's ablations (and its MPC-CEM baseline's planner, ``sampler="cem"``) are evaluated on
+    one training run.
 
     :param policy: The base learner's policy (``"MlpPolicy"`` or an ``ActorCriticPolicy`` class).
     :param env: The environment to learn from (if registered in Gym, can be str).
@@ -142,11 +143,17 @@ class MPCMFRL(BaseAlgorithm):
     :param horizon: Planning horizon H (>= 1).
     :param n_samples: Number of imagined trajectories N (>= 1).
     :param n_elites: Number of best trajectories E averaged by soft-greedy selection (1 <= E <= N).
-    :param sampler: Trajectory sampler Z: ``"policy"`` (Eq. 5) or ``"uniform"`` (Z = U).
+    :param sampler: Trajectory sampler Z: ``"policy"`` (Eq. 5), ``"uniform"`` (Z = U), or a planner
+        that optimises the action sequences under the same Eq. 6 score and executes its first action:
+        ``"cem"`` (the paper's MPC-CEM baseline), ``"mppi"`` or ``"icem"``.
     :param selection: ``"soft_greedy"`` (Eq. 7) or ``"greedy"`` (Eq. 4).
     :param terminal_value: Score with the terminal value :math:`\\gamma^H V` (Eq. 6); ``False`` sets
         :math:`R_\\phi = 0` (Eq. 3).
     :param lookahead: Act by lookahead (``True``) or with the plain base policy.
+    :param planner_kwargs: Further settings of a planner sampler (``n_iterations``, ``smoothing``,
+        ``temperature``, ``noise_beta``, ...; see :mod:`sb3_dvpmc.common.planners`); its population
+        is ``n_samples``, its horizon ``horizon`` and its elites ``n_elites``. Only planner samplers
+        take it.
     :param dataset_size: Capacity of the model's dataset D, in transitions (oldest dropped first).
     :param model_gradient_steps: Adam steps per model fit (one fit after every rollout).
     :param model_batch_size: Minibatch size of model fitting.
@@ -184,6 +191,7 @@ class MPCMFRL(BaseAlgorithm):
         selection: str = "soft_greedy",
         terminal_value: bool = True,
         lookahead: bool = True,
+        planner_kwargs: dict[str, Any] | None = None,
         dataset_size: int = 1_000_000,
         model_gradient_steps: int = 500,
         model_batch_size: int = 256,
@@ -203,7 +211,7 @@ class MPCMFRL(BaseAlgorithm):
     ) -> None:
         # Invalid settings fail before any environment is built or any training starts.
         base_class = self._resolve_base_algo(base_algo)
-        check_lookahead_settings(horizon, n_samples, n_elites, sampler, selection)
+        check_lookahead_settings(horizon, n_samples, n_elites, sampler, selection, planner_kwargs)
         self._check_base_kwargs(base_class, base_kwargs)
         for name, value in (
             ("dataset_size", dataset_size),
@@ -240,6 +248,7 @@ class MPCMFRL(BaseAlgorithm):
         self.selection = selection
         self.terminal_value = terminal_value
         self.lookahead = lookahead
+        self.planner_kwargs = dict(planner_kwargs or {})
         self.dataset_size = dataset_size
         self.model_gradient_steps = model_gradient_steps
         self.model_batch_size = model_batch_size
@@ -345,6 +354,7 @@ class MPCMFRL(BaseAlgorithm):
             model_learning_rate=self.model_learning_rate,
             dynamics_fn=self.dynamics_fn,
             reward_fn=self.reward_fn,
+            planner_kwargs=self.planner_kwargs,
         ).to(self.device)
         self.replay_buffer = ReplayBuffer(
             self.dataset_size,  # SB3 splits the capacity over the envs

@@ -12,25 +12,47 @@ from stable_baselines3.common.vec_env import VecNormalize
 from torch import nn
 
 from sb3_dvpmc.common.models import PredictiveModel, RewardModel
+from sb3_dvpmc.common.planners import PLANNERS, BasePlanner, check_planner_settings, make_planner, planner_parameters
 
 #: ``fn(obs, action) -> next_obs`` on raw observations and env-unit actions (torch tensors).
 DynamicsFn = Callable[[th.Tensor, th.Tensor], th.Tensor]
 #: ``fn(obs, action, next_obs) -> reward of shape (batch,)`` on raw observations and env-unit actions.
 RewardFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 
-SAMPLERS = ("policy", "uniform")
+#: Samplers that optimise action sequences with a planner of :mod:`sb3_dvpmc.common.planners`.
+PLANNER_SAMPLERS = tuple(PLANNERS)
+SAMPLERS = ("policy", "uniform", *PLANNER_SAMPLERS)
 SELECTIONS = ("soft_greedy", "greedy")
+# MPCMFRL's own settings that a planner sampler receives (as horizon, population_size, n_elites).
+_OWN_PLANNER_SETTINGS = ("horizon", "population_size", "n_elites")
 
 
-def check_lookahead_settings(horizon: Any, n_samples: Any, n_elites: Any, sampler: Any, selection: Any) -> None:
+def lookahead_planner_settings(
+    sampler: str, horizon: int, n_samples: int, n_elites: int, planner_kwargs: dict[str, Any] | None
+) -> dict[str, Any]:
+    """
+    The settings of the planner of a planner sampler: ``horizon`` H, ``n_samples`` N as the
+    population, ``n_elites`` E where the planner has elites (CEM, iCEM), then ``planner_kwargs``.
+    """
+    own = {"horizon": horizon, "population_size": n_samples, "n_elites": n_elites}
+    accepted = planner_parameters(sampler)
+    return {**{name: value for name, value in own.items() if name in accepted}, **(planner_kwargs or {})}
+
+
+def check_lookahead_settings(
+    horizon: Any, n_samples: Any, n_elites: Any, sampler: Any, selection: Any, planner_kwargs: Any = None
+) -> None:
     """
     Validate the lookahead settings; raises a ``ValueError`` that names the parameter.
 
     :param horizon: Planning horizon H (>= 1).
     :param n_samples: Number of imagined trajectories N (>= 1).
     :param n_elites: Number of best trajectories E averaged by soft-greedy selection (1 <= E <= N).
-    :param sampler: ``"policy"`` (Z = pi, Eq. 5) or ``"uniform"`` (Z = U).
+    :param sampler: ``"policy"`` (Z = pi, Eq. 5), ``"uniform"`` (Z = U), or a planner:
+        ``"cem"`` (the paper's MPC-CEM baseline), ``"mppi"``, ``"icem"``.
     :param selection: ``"soft_greedy"`` (Eq. 7) or ``"greedy"`` (Eq. 4).
+    :param planner_kwargs: Further settings of the planner of a planner sampler (``None`` or a dict;
+        only planner samplers take them).
     """
 
     def is_int(value: Any) -> bool:
@@ -51,6 +73,27 @@ def check_lookahead_settings(horizon: Any, n_samples: Any, n_elites: Any, sample
         raise ValueError(f"Invalid MPCMFRL parameter sampler={sampler!r}: supported samplers are {list(SAMPLERS)}")
     if selection not in SELECTIONS:
         raise ValueError(f"Invalid MPCMFRL parameter selection={selection!r}: supported selections are {list(SELECTIONS)}")
+    if planner_kwargs is not None and not isinstance(planner_kwargs, dict):
+        raise ValueError(f"Invalid MPCMFRL parameter planner_kwargs={planner_kwargs!r}: it must be a dict or None")
+    if sampler not in PLANNER_SAMPLERS:
+        if planner_kwargs:
+            raise ValueError(
+                f"Invalid MPCMFRL parameter planner_kwargs={planner_kwargs!r}: only the planner samplers "
+                f"{list(PLANNER_SAMPLERS)} take planner settings, sampler={sampler!r} does not"
+            )
+        return
+    accepted = planner_parameters(sampler) - set(_OWN_PLANNER_SETTINGS)
+    unknown = set(planner_kwargs or {}) - accepted
+    if unknown:
+        raise ValueError(
+            f"Invalid MPCMFRL parameter planner_kwargs={planner_kwargs!r}: unknown keys {sorted(unknown)}; "
+            f"sampler={sampler!r} accepts {sorted(accepted)}"
+        )
+    # The planner validates its own settings; a throwaway one keeps a single set of rules.
+    try:
+        check_planner_settings(sampler, **lookahead_planner_settings(sampler, horizon, n_samples, n_elites, planner_kwargs))
+    except ValueError as error:
+        raise ValueError(f"Invalid MPCMFRL parameter {error}") from error
 
 
 class MPCMFRLPolicy(BasePolicy):
@@ -67,6 +110,14 @@ class MPCMFRLPolicy(BasePolicy):
     3. action selection: the mean first action of the E best trajectories (soft-greedy, Eq. 7) or
        the first action of the best one (greedy, Eq. 4).
 
+    With a planner sampler (``"cem"``, ``"mppi"``, ``"icem"``) the action sequences are not drawn
+    step by step but optimised by that planner (the paper's MPC-CEM baseline with ``"cem"``): N
+    sequences per iteration over the horizon H (E elites where the planner has them), each scored
+    by Eq. 6 on the same model and normalisation path (:meth:`score_sequences`); the planner's first
+    action is executed and ``selection`` is not used. The planner starts from the centre of the
+    action bounds at every call (no warm start), so the same observation gives the same
+    deterministic action, as with the other samplers.
+
     All N trajectories of all envs are one batch: one model call per horizon step. The models work
     on raw observations; when the training env is a ``VecNormalize``, its statistics (copied into
     buffers by :meth:`sync_normalization`) map between raw states and what the policy, the value
@@ -79,7 +130,7 @@ class MPCMFRLPolicy(BasePolicy):
     :param horizon: Planning horizon H.
     :param n_samples: Number of imagined trajectories N per env.
     :param n_elites: Number of best trajectories E averaged by soft-greedy selection.
-    :param sampler: ``"policy"`` (Eq. 5) or ``"uniform"``.
+    :param sampler: ``"policy"`` (Eq. 5), ``"uniform"``, or a planner: ``"cem"``, ``"mppi"``, ``"icem"``.
     :param selection: ``"soft_greedy"`` (Eq. 7) or ``"greedy"`` (Eq. 4).
     :param terminal_value: Add :math:`\\gamma^H V` of the last imagined state (Eq. 6); ``False`` scores by rewards only.
     :param lookahead: Act by lookahead; ``False`` acts with the plain base policy.
@@ -92,6 +143,8 @@ class MPCMFRLPolicy(BasePolicy):
     :param dynamics_fn: Known dynamics ``fn(obs, action) -> next_obs`` (raw obs, env-unit actions);
         replaces the learned dynamics model.
     :param reward_fn: Known reward ``fn(obs, action, next_obs)``; replaces the learned reward model.
+    :param planner_kwargs: Further settings of the planner of a planner sampler (for instance
+        ``n_iterations``, ``temperature``, ``noise_beta``; see :mod:`sb3_dvpmc.common.planners`).
     """
 
     obs_mean: th.Tensor
@@ -122,10 +175,11 @@ class MPCMFRLPolicy(BasePolicy):
         model_learning_rate: float = 1e-3,
         dynamics_fn: DynamicsFn | None = None,
         reward_fn: RewardFn | None = None,
+        planner_kwargs: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(observation_space, action_space, squash_output=False)
         assert isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)
-        check_lookahead_settings(horizon, n_samples, n_elites, sampler, selection)
+        check_lookahead_settings(horizon, n_samples, n_elites, sampler, selection, planner_kwargs)
         self.base_policy = base_policy
         self.horizon = horizon
         self.n_samples = n_samples
@@ -140,6 +194,7 @@ class MPCMFRLPolicy(BasePolicy):
         self.reward_net_arch = list(reward_net_arch or [200, 200])
         self.dynamics_fn = dynamics_fn
         self.reward_fn = reward_fn
+        self.planner_kwargs = dict(planner_kwargs or {})
 
         obs_dim = int(np.prod(observation_space.shape))
         action_dim = int(np.prod(action_space.shape))
@@ -192,6 +247,10 @@ class MPCMFRLPolicy(BasePolicy):
         """Env-unit actions to ``[-1, 1]``, the scale the models are trained on."""
         return 2.0 * (action - self.action_low) / (self.action_high - self.action_low) - 1.0
 
+    def unscale_action_tensor(self, scaled_action: th.Tensor) -> th.Tensor:
+        """Actions in ``[-1, 1]`` to env units (the inverse of :meth:`scale_action_tensor`)."""
+        return self.action_low + 0.5 * (scaled_action + 1.0) * (self.action_high - self.action_low)
+
     def predict_next(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
         """Next raw observation for raw ``obs`` and env-unit ``action``."""
         if self.dynamics_fn is not None:
@@ -224,12 +283,41 @@ class MPCMFRLPolicy(BasePolicy):
         :return: first actions ``(n_envs, n_samples, action_dim)`` (env units) and scores ``(n_envs, n_samples)``.
         """
         n_envs = raw_obs.shape[0]
-        state = raw_obs.repeat_interleave(self.n_samples, dim=0)
+        first_action, returns = self._imagine(
+            raw_obs, self.n_samples, lambda step, state: self._sample_actions(state, generator)
+        )
+        return first_action.reshape(n_envs, self.n_samples, self.action_dim), returns.reshape(n_envs, self.n_samples)
+
+    def score_sequences(self, raw_obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """
+        Score given action sequences by Eq. 6, through the same model and normalisation as :meth:`score`.
+
+        :param raw_obs: Raw observations ``(n_envs, obs_dim)``.
+        :param actions: Env-unit action sequences ``(n_envs, n_sequences, horizon, action_dim)``.
+        :return: Scores ``(n_envs, n_sequences)``.
+        """
+        n_envs, n_sequences, horizon, action_dim = actions.shape
+        if horizon != self.horizon:
+            raise ValueError(f"score_sequences got sequences of {horizon} steps; the horizon is {self.horizon}")
+        flat = actions.reshape(n_envs * n_sequences, horizon, action_dim)  # env-major, like the imagined states
+        _, returns = self._imagine(raw_obs, n_sequences, lambda step, state: flat[:, step])
+        return returns.reshape(n_envs, n_sequences)
+
+    def _imagine(
+        self, raw_obs: th.Tensor, n_per_env: int, action_at: Callable[[int, th.Tensor], th.Tensor]
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Roll ``n_per_env`` trajectories per observation through the model (one batched call per step)
+        and score them by Eq. 6; ``action_at(step, states)`` gives the env-unit actions of a step.
+
+        :return: First actions ``(n_envs * n_per_env, action_dim)`` and returns ``(n_envs * n_per_env,)``.
+        """
+        state = raw_obs.repeat_interleave(n_per_env, dim=0)
         returns = th.zeros(state.shape[0], device=state.device)
         discount = 1.0
         first_action = th.empty(0)
         for step in range(self.horizon):
-            action = self._sample_actions(state, generator)
+            action = action_at(step, state)
             next_state = self.predict_next(state, action)
             returns = returns + discount * self.reward_scale * self.predict_reward(state, action, next_state)
             discount *= self.gamma
@@ -238,7 +326,7 @@ class MPCMFRLPolicy(BasePolicy):
             state = next_state
         if self.terminal_value:
             returns = returns + discount * self.base_policy.predict_values(self.to_policy_obs(state)).reshape(-1)
-        return first_action.reshape(n_envs, self.n_samples, self.action_dim), returns.reshape(n_envs, self.n_samples)
+        return first_action, returns
 
     @staticmethod
     def select(first_actions: th.Tensor, scores: th.Tensor, n_elites: int) -> th.Tensor:
@@ -261,10 +349,30 @@ class MPCMFRLPolicy(BasePolicy):
             # The same observation gives the same action at every call, and after save()/load().
             generator = th.Generator(device=policy_obs.device)
             generator.manual_seed(self.lookahead_seed)
-        check_lookahead_settings(self.horizon, self.n_samples, self.n_elites, self.sampler, self.selection)
+        check_lookahead_settings(
+            self.horizon, self.n_samples, self.n_elites, self.sampler, self.selection, self.planner_kwargs
+        )
+        if self.sampler in PLANNER_SAMPLERS:
+            return self.plan_with_planner(self.to_raw_obs(policy_obs), generator)
         first_actions, scores = self.score(self.to_raw_obs(policy_obs), generator)
         n_elites = self.n_elites if self.selection == "soft_greedy" else 1
         return self.select(first_actions, scores, n_elites)
+
+    def make_lookahead_planner(self) -> BasePlanner:
+        """A fresh planner of the planner sampler, with the current lookahead settings."""
+        settings = lookahead_planner_settings(self.sampler, self.horizon, self.n_samples, self.n_elites, self.planner_kwargs)
+        return make_planner(self.sampler, self.action_dim, **settings)
+
+    def plan_with_planner(self, raw_obs: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
+        """
+        Lookahead with a planner sampler: optimise action sequences by Eq. 6 (:meth:`score_sequences`)
+        and return the first action of the plan, in env units, for raw observations ``(n_envs, obs_dim)``.
+        """
+
+        def score_fn(obs: th.Tensor, scaled_actions: th.Tensor) -> th.Tensor:
+            return self.score_sequences(obs, self.unscale_action_tensor(scaled_actions))
+
+        return self.unscale_action_tensor(self.make_lookahead_planner().plan(raw_obs, score_fn, generator=generator))
 
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)
