@@ -492,8 +492,9 @@ class ICEMPlanner(BasePlanner):
       the standard deviation kept at least ``min_std``.
 
     The executed plan is the best sequence seen in all iterations (the paper executes the best
-    elite, which is the same sequence when the scores are deterministic: the best elite is always
-    kept). Unlike the paper, which warm-starts from the shifted mean, the shifted executed plan
+    elite of the last iteration, which is the same sequence when the scores are deterministic and at
+    least one elite is kept, ``n_keep >= 1``: the best elite is then a candidate of every later
+    iteration). Unlike the paper, which warm-starts from the shifted mean, the shifted executed plan
     warm-starts the next step. Proposals, if any, are candidates of every iteration.
 
     :param action_dim: Size of the action.
