@@ -80,8 +80,8 @@ def test_a_saved_prior_acts_the_same_after_load(tmp_path):
                   n_iterations=1, model_train_freq=60, model_gradient_steps=10, prior_fraction=0.5)
     model.learn(150)
     obs = np.array([[0.3, 0.9, -0.2]], dtype=np.float32)
-    before = model.predict(obs, deterministic=True)[0]
     model.save(tmp_path / "m.zip")
+    before = model.predict(obs, deterministic=True)[0]  # the warm start moves on after this call
     loaded = DVPMC.load(tmp_path / "m.zip")
     assert bool(loaded.policy.prior_fitted) and loaded.policy.n_proposals == 8
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], before, atol=1e-6)

@@ -203,10 +203,10 @@ class DVPMCPolicy(BasePolicy):
     @property
     def n_proposals(self) -> int:
         """Sequences per env that the policy prior proposes to the planner at every call."""
-        population = int(self.planner_kwargs.get("population_size", getattr(self.planner, "population_size", 0)))
+        population = int(getattr(self.planner, "population_size", 0))
         if self.prior is None or population < 2:
             return 0
-        return min(max(1, round(self.prior_fraction * population)), population - 1)
+        return min(max(1, round(self.prior_fraction * population)), self.planner.max_proposals())
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
