@@ -66,6 +66,9 @@ class DVPMCPolicy(BasePolicy):
         ``n_members`` (5), ``n_particles`` (20, particles per action sequence), ``propagation``
         (``"tsinf"``, ``"ts1"`` or ``"mean"``) and ``uncertainty_penalty`` (0.0, the weight of the
         standard deviation of the particles' returns).
+    :param compile_models: Plan with ``torch.compile``-d copies of the predictive (deterministic MLP
+        only), reward, termination and value models (they share the parameters, so training is
+        unchanged). The first planning calls of every new batch shape pay the compilation.
     :param optimizer_class: Optimiser class (Adam by default).
     :param optimizer_kwargs: Extra keyword arguments of the optimisers.
     :param normalize_images: Unused (images are not supported), kept for SB3's interface.
@@ -99,6 +102,7 @@ class DVPMCPolicy(BasePolicy):
         prior_noise_std: float = 0.1,
         dynamics_model: str = "deterministic",
         ensemble_kwargs: dict[str, Any] | None = None,
+        compile_models: bool = False,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         normalize_images: bool = False,
@@ -152,6 +156,9 @@ class DVPMCPolicy(BasePolicy):
         self.prior_fraction = prior_fraction
         self.prior_net_arch = list(prior_net_arch or [256, 256])
         self.prior_noise_std = prior_noise_std
+        self.compile_models = bool(compile_models)
+        # Compiled planning copies, outside the module tree so that state_dict() and save() ignore them.
+        self._compiled: dict[str, Any] = {}
 
         action_dim = int(np.prod(action_space.shape))
         self.obs_dim, self.action_dim = obs_dim, action_dim
@@ -230,6 +237,7 @@ class DVPMCPolicy(BasePolicy):
                 prior_fraction=self.prior_fraction,
                 prior_net_arch=self.prior_net_arch,
                 prior_noise_std=self.prior_noise_std,
+                compile_models=self.compile_models,
                 dynamics_model=self.dynamics_model,
                 ensemble_kwargs=dict(self.ensemble_kwargs) or None,
                 optimizer_class=self.optimizer_class,
@@ -249,6 +257,15 @@ class DVPMCPolicy(BasePolicy):
     def _env_action(self, scaled_action: th.Tensor) -> th.Tensor:
         low, high = self._action_low.to(scaled_action.device), self._action_high.to(scaled_action.device)
         return low + 0.5 * (scaled_action + 1.0) * (high - low)
+
+    def _planning_module(self, name: str) -> Any:
+        """The module ``name`` for planning: itself, or with ``compile_models`` its compiled copy."""
+        module = getattr(self, name)
+        if not self.compile_models or module is None or isinstance(module, ProbabilisticEnsemble):
+            return module
+        if name not in self._compiled:
+            self._compiled[name] = th.compile(module)
+        return self._compiled[name]
 
     def make_scorer(self, generator: th.Generator | None = None) -> TrajectoryScorer:
         """
@@ -273,7 +290,7 @@ class DVPMCPolicy(BasePolicy):
 
         else:
             assert self.reward_model is not None
-            reward_fn = self.reward_model
+            reward_fn = self._planning_module("reward_model")
 
         termination_fn: TransitionFn | None = None
         if self.termination_fn is not None:
@@ -283,7 +300,7 @@ class DVPMCPolicy(BasePolicy):
                 return user_termination(obs, self._env_action(action), next_obs).float()
 
         elif self.termination_model is not None and bool(self.termination_seen):
-            model = self.termination_model
+            model = self._planning_module("termination_model")
 
             def termination_fn(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
                 return model(next_obs)
@@ -296,7 +313,7 @@ class DVPMCPolicy(BasePolicy):
 
             return TrajectoryScorer(
                 self.dynamics,
-                self.value,
+                self._planning_module("value"),
                 reward_fn,
                 termination_fn,
                 self.objective,
@@ -305,7 +322,14 @@ class DVPMCPolicy(BasePolicy):
                 uncertainty_penalty=settings["uncertainty_penalty"],
                 propagator=propagator,
             )
-        return TrajectoryScorer(self.dynamics, self.value, reward_fn, termination_fn, self.objective, self.gamma)
+        return TrajectoryScorer(
+            self._planning_module("dynamics"),
+            self._planning_module("value"),
+            reward_fn,
+            termination_fn,
+            self.objective,
+            self.gamma,
+        )
 
     def plan(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
         """Plan actions in ``[-1, 1]`` for a batch of raw observations ``(n_envs, obs_dim)``."""
