@@ -86,14 +86,20 @@ def convert_dvpmc_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     params["population_size"] = 2 ** params.pop("population_size_pow")
     # Elites as a fraction keeps n_elites <= population_size whatever the population is.
     params["n_elites"] = max(1, round(params.pop("elite_fraction") * params["population_size"]))
-    params["planner_kwargs"] = {"init_std": params.pop("init_std")}
+    spread = params.pop("init_std")
+    if params.get("planner") == "mppi":
+        # MPPI has no elites; its sampling spread is noise_std, its weighting a temperature.
+        params["planner_kwargs"] = {"noise_std": spread, "temperature": params.pop("temperature")}
+    else:
+        params["planner_kwargs"] = {"init_std": spread}
     return params
 
 
 def sample_dvpmc_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]) -> dict[str, Any]:
     """
-    Optuna sampler of DVPMC hyperparameters: the planner (horizon, CEM population, elites,
-    iterations, initial spread), the value learning (learning rate, tau, TD steps, gamma) and the
+    Optuna sampler of DVPMC hyperparameters: the planner (CEM, MPPI or iCEM; horizon, population,
+    elites, iterations, initial spread, MPPI's temperature; the share of proposals from the policy
+    prior), the value learning (learning rate, tau, TD steps, gamma) and the
     model fitting (learning rate, schedule). Network sizes are left to the entry (``policy_kwargs``).
 
     :param trial: The Optuna trial.
@@ -103,6 +109,8 @@ def sample_dvpmc_params(trial: optuna.Trial, n_actions: int, n_envs: int, additi
     :return: Keyword arguments of :class:`~sb3_dvpmc.DVPMC`.
     """
     sampled = {
+        "planner": trial.suggest_categorical("planner", ["cem", "mppi", "icem"]),
+        "prior_fraction": trial.suggest_categorical("prior_fraction", [0.0, 0.1, 0.25]),
         "horizon": trial.suggest_int("horizon", 3, 20),
         "population_size_pow": trial.suggest_int("population_size_pow", 6, 9),
         "elite_fraction": trial.suggest_float("elite_fraction", 0.05, 0.2),
@@ -116,6 +124,8 @@ def sample_dvpmc_params(trial: optuna.Trial, n_actions: int, n_envs: int, additi
         "model_train_freq": trial.suggest_categorical("model_train_freq", [100, 250, 500]),
         "model_gradient_steps": trial.suggest_categorical("model_gradient_steps", [100, 250, 500]),
     }
+    if sampled["planner"] == "mppi":
+        sampled["temperature"] = trial.suggest_float("temperature", 0.1, 10.0, log=True)
     hyperparams = convert_dvpmc_params(sampled)
     # Stored with the trial so the derived values are visible in the study, as the Zoo does for gamma.
     for key in ("gamma", "population_size", "n_elites"):

@@ -261,9 +261,12 @@ def test_dvpmc_sampler_gives_constructor_arguments() -> None:
         "model_learning_rate": 5e-4,
         "model_train_freq": 250,
         "model_gradient_steps": 100,
+        "planner": "cem",
+        "prior_fraction": 0.25,
     }
     trial = optuna.trial.FixedTrial(params)
     hyperparams = zoo.sample_dvpmc_params(trial, 1, 1, {})
+    assert hyperparams["prior_fraction"] == 0.25
     assert hyperparams["population_size"] == 128
     assert hyperparams["n_elites"] == 13
     assert hyperparams["gamma"] == pytest.approx(0.98)
@@ -273,6 +276,12 @@ def test_dvpmc_sampler_gives_constructor_arguments() -> None:
     model = sb3_dvpmc.DVPMC("MlpPolicy", ENV_ID, **hyperparams)
     assert model.policy.planner.horizon == 7
     assert model.n_elites == 13
+    # MPPI has no initial std but a noise spread and a temperature.
+    mppi = {**params, "planner": "mppi", "temperature": 2.0}
+    hyperparams = zoo.sample_dvpmc_params(optuna.trial.FixedTrial(mppi), 1, 1, {})
+    assert hyperparams["planner_kwargs"] == {"noise_std": 0.3, "temperature": 2.0}
+    assert zoo.convert_dvpmc_params(mppi) == hyperparams
+    assert type(sb3_dvpmc.DVPMC("MlpPolicy", ENV_ID, **hyperparams).policy.planner).__name__ == "MPPIPlanner"
 
 
 def test_mpcmfrl_sampler_conversion() -> None:
