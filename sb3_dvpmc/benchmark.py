@@ -86,6 +86,8 @@ class RunConfig:
     out_dir: str
     algo_kwargs: dict[str, Any]
     save_models: bool = False
+    #: Stop the run at the first evaluation whose metric reaches this value (``None``: run the budget).
+    stop_at: float | None = None
 
 
 # RL Zoo's MuJoCo hyperparameters of the base learners (rl_zoo3/hyperparams/trpo.yml and ppo.yml):
@@ -330,6 +332,7 @@ def run_one(cfg: RunConfig) -> str:
             self.next_eval = cfg.eval_freq
             self.eval_time = 0.0
             self.start = time.perf_counter()
+            self.last_metric: dict[str, float] = {}
 
         def _on_step(self) -> bool:
             if self.num_timesteps >= self.next_eval:
@@ -374,11 +377,16 @@ def run_one(cfg: RunConfig) -> str:
                     }
                     if goal_env:
                         row["success_rate"] = success_rate
+                    self.last_metric[name] = row["success_rate"] if goal_env else row["mean_return"]
                     with open(paths[name] + ".partial", "a", newline="") as f:
                         writer = csv.DictWriter(f, fieldnames=GOAL_RUN_FIELDS if goal_env else RUN_FIELDS)
                         if f.tell() == 0:
                             writer.writeheader()
                         writer.writerow(row)
+                # Steps to threshold are known once the first row reaches it; the rest would be spent on evaluations.
+                first = variants[0][0]
+                if cfg.stop_at is not None and self.last_metric.get(first, -np.inf) >= cfg.stop_at:
+                    return False
             return True
 
     for name_path in paths.values():
@@ -620,12 +628,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--include-partial", action="store_true", help="also summarise runs still in progress (.csv.partial)"
     )
+    parser.add_argument(
+        "--stop-at-threshold",
+        action="store_true",
+        help="end each run at its first evaluation that reaches --threshold (saves the evaluations after it)",
+    )
     parser.add_argument("--ratio-to", default="mf_d", help="row that checkpoint returns are compared with (e.g. sac)")
     parser.add_argument("--summarize-only", action="store_true", help="rebuild table and plot from existing runs")
     parser.add_argument("--latency-only", action="store_true", help="only time actions at 1 and 8 envs (idle machine)")
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.budget < 1 or args.eval_freq < 1 or args.eval_episodes < 1:
         parser.error("--seeds, --budget, --eval-freq and --eval-episodes must be >= 1")
+    if args.stop_at_threshold and args.threshold is None:
+        parser.error("--stop-at-threshold needs --threshold")
     unknown = {algo for algo in args.algos if algo.split("-", 1)[0] not in ALGOS}
     if unknown:
         parser.error(f"unknown algos {sorted(unknown)}; supported: {', '.join(ALGOS)}")
@@ -648,6 +663,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 out_dir,
                 args.algo_kwargs.get(algo, {}),
                 args.save_models,
+                args.threshold if args.stop_at_threshold else None,
             )
             for seed in range(args.seeds)  # seed-major, so every algorithm has results early
             for algo in args.algos

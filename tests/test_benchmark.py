@@ -54,6 +54,17 @@ def test_tiny_benchmark_writes_csv_table_and_plot(tmp_path):
     assert "| dvpmc | 1 |" in (out / "summary.md").read_text()
 
 
+def test_a_run_can_stop_at_its_first_evaluation_at_the_threshold(tmp_path):
+    out = tmp_path / "stop"
+    argv = ["--env", "Pendulum-v1", "--algos", "td3", "--seeds", "1", "--budget", "300", "--eval-freq", "100"]
+    argv += ["--eval-episodes", "1", "--threshold=-1e9", "--stop-at-threshold", "--workers", "1", "--out", str(out)]
+    benchmark.main(argv)
+    with open(out / "runs" / "td3_seed0.csv") as f:
+        assert [int(r["timesteps"]) for r in csv.DictReader(f)] == [100]
+    with pytest.raises(SystemExit):
+        benchmark.main(["--env", "Pendulum-v1", "--stop-at-threshold", "--out", str(tmp_path)])
+
+
 def test_labelled_rows_build_their_algorithm_with_their_own_settings():
     model = benchmark.make_algo("dvpmc-short", "Pendulum-v1", 0, {"horizon": 3})
     assert type(model).__name__ == "DVPMC" and model.horizon == 3
