@@ -91,3 +91,28 @@ def test_a_saved_prior_acts_the_same_after_load(tmp_path):
 def test_bad_prior_fraction_is_refused_before_training(fraction):
     with pytest.raises(ValueError, match="prior_fraction"):
         DVPMC("MlpPolicy", "Pendulum-v1", prior_fraction=fraction)
+
+
+def test_a_model_saved_before_the_prior_existed_still_loads(tmp_path):
+    import io
+    import zipfile
+
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, learning_starts=50, population_size=16, n_elites=4)
+    model.learn(60)
+    model.save(tmp_path / "new.zip")
+    # Rewrite the archive without the flag, as version 0.1.0 wrote it.
+    with zipfile.ZipFile(tmp_path / "new.zip") as src, zipfile.ZipFile(tmp_path / "old.zip", "w") as dst:
+        for item in src.infolist():
+            data = src.read(item.filename)
+            if item.filename == "policy.pth":
+                state = th.load(io.BytesIO(data), weights_only=False)
+                del state["prior_fitted"]
+                buffer = io.BytesIO()
+                th.save(state, buffer)
+                data = buffer.getvalue()
+            dst.writestr(item, data)
+    obs = np.array([[0.3, 0.9, -0.2]], dtype=np.float32)
+    old = DVPMC.load(tmp_path / "old.zip")
+    new = DVPMC.load(tmp_path / "new.zip")
+    assert not bool(old.policy.prior_fitted)
+    np.testing.assert_allclose(old.predict(obs, deterministic=True)[0], new.predict(obs, deterministic=True)[0])

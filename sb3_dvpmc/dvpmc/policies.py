@@ -247,6 +247,11 @@ class DVPMCPolicy(BasePolicy):
         )
         return data
 
+    def _load_from_state_dict(self, state_dict: Any, prefix: str, *args: Any, **kwargs: Any) -> None:
+        # Models saved before the policy prior existed have no ``prior_fitted`` flag: they had no prior.
+        state_dict.setdefault(prefix + "prior_fitted", th.zeros((), dtype=th.bool))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     # The planner's warm start travels with state_dict(), hence with save()/load().
     def get_extra_state(self) -> dict[str, th.Tensor]:
         return self.planner.get_state()
