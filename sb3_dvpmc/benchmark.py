@@ -377,7 +377,7 @@ def run_one(cfg: RunConfig) -> str:
                     }
                     if goal_env:
                         row["success_rate"] = success_rate
-                    self.last_metric[name] = row["success_rate"] if goal_env else row["mean_return"]
+                    self.last_metric[name] = success_rate if goal_env else float(np.mean(returns))
                     with open(paths[name] + ".partial", "a", newline="") as f:
                         writer = csv.DictWriter(f, fieldnames=GOAL_RUN_FIELDS if goal_env else RUN_FIELDS)
                         if f.tell() == 0:
