@@ -207,6 +207,7 @@ def test_state_round_trip():
         ({"n_iterations": 0}, "n_iterations=0"),
         ({"smoothing": 1.0}, "smoothing=1.0"),
         ({"init_std": 0.0}, "init_std=0.0"),
+        ({"init_std": float("inf")}, "init_std=inf"),
         ({"min_std": 2.0}, "min_std=2.0"),
     ],
 )

@@ -219,24 +219,14 @@ class CEMPlanner(BasePlanner):
         min_std: float = 0.05,
     ) -> None:
         super().__init__(action_dim, horizon)
-        if not _is_int(population_size) or population_size < 1:
-            raise _bad("population_size", population_size, "it must be an integer >= 1")
-        if not _is_int(n_elites) or not 1 <= n_elites <= population_size:
-            raise _bad("n_elites", n_elites, f"it must be an integer between 1 and population_size={population_size}")
-        if not _is_int(n_iterations) or n_iterations < 1:
-            raise _bad("n_iterations", n_iterations, "it must be an integer >= 1")
-        if not 0.0 <= smoothing < 1.0:
-            raise _bad("smoothing", smoothing, "it must be in [0, 1)")
-        if not init_std > 0.0:
-            raise _bad("init_std", init_std, "it must be > 0")
-        if not 0.0 <= min_std <= init_std:
-            raise _bad("min_std", min_std, f"it must be in [0, init_std={init_std}]")
+        _check_elite_search(population_size, n_elites, n_iterations)
+        _check_gaussian(smoothing, init_std, min_std)
         self.population_size = int(population_size)
         self.n_elites = int(n_elites)
         self.n_iterations = int(n_iterations)
-        self.smoothing = smoothing
-        self.init_std = init_std
-        self.min_std = min_std
+        self.smoothing = float(smoothing)
+        self.init_std = float(init_std)
+        self.min_std = float(min_std)
 
     def max_proposals(self) -> int:
         return self.population_size - 1  # candidate 0 is the current mean
@@ -284,6 +274,26 @@ class CEMPlanner(BasePlanner):
 
 def _is_real(value: Any) -> bool:
     return isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _check_elite_search(population_size: Any, n_elites: Any, n_iterations: Any) -> None:
+    # The settings CEM and iCEM share: population, elites and iterations per action.
+    if not _is_int(population_size) or population_size < 1:
+        raise _bad("population_size", population_size, "it must be an integer >= 1")
+    if not _is_int(n_elites) or not 1 <= n_elites <= population_size:
+        raise _bad("n_elites", n_elites, f"it must be an integer between 1 and population_size={population_size}")
+    if not _is_int(n_iterations) or n_iterations < 1:
+        raise _bad("n_iterations", n_iterations, "it must be an integer >= 1")
+
+
+def _check_gaussian(smoothing: Any, init_std: Any, min_std: Any) -> None:
+    # The sampling distribution's settings CEM and iCEM share.
+    if not _is_real(smoothing) or not 0.0 <= smoothing < 1.0:
+        raise _bad("smoothing", smoothing, "it must be in [0, 1)")
+    if not _is_real(init_std) or init_std <= 0.0:
+        raise _bad("init_std", init_std, "it must be a finite number > 0")
+    if not _is_real(min_std) or not 0.0 <= min_std <= init_std:
+        raise _bad("min_std", min_std, f"it must be in [0, init_std={init_std}]")
 
 
 def _nan_to_worst(scores: th.Tensor) -> th.Tensor:
@@ -525,24 +535,14 @@ class ICEMPlanner(BasePlanner):
         min_std: float = 0.05,
     ) -> None:
         super().__init__(action_dim, horizon)
-        if not _is_int(population_size) or population_size < 1:
-            raise _bad("population_size", population_size, "it must be an integer >= 1")
-        if not _is_int(n_elites) or not 1 <= n_elites <= population_size:
-            raise _bad("n_elites", n_elites, f"it must be an integer between 1 and population_size={population_size}")
-        if not _is_int(n_iterations) or n_iterations < 1:
-            raise _bad("n_iterations", n_iterations, "it must be an integer >= 1")
+        _check_elite_search(population_size, n_elites, n_iterations)
         if not _is_real(decay) or decay < 1.0:
             raise _bad("decay", decay, "it must be a finite number >= 1")
         if not _is_real(keep_elites) or not 0.0 <= keep_elites <= 1.0:
             raise _bad("keep_elites", keep_elites, "it must be in [0, 1]")
         if not _is_real(noise_beta) or noise_beta < 0.0:
             raise _bad("noise_beta", noise_beta, "it must be a finite number >= 0")
-        if not _is_real(smoothing) or not 0.0 <= smoothing < 1.0:
-            raise _bad("smoothing", smoothing, "it must be in [0, 1)")
-        if not _is_real(init_std) or init_std <= 0.0:
-            raise _bad("init_std", init_std, "it must be a finite number > 0")
-        if not _is_real(min_std) or not 0.0 <= min_std <= init_std:
-            raise _bad("min_std", min_std, f"it must be in [0, init_std={init_std}]")
+        _check_gaussian(smoothing, init_std, min_std)
         self.population_size = int(population_size)
         self.n_elites = int(n_elites)
         self.n_iterations = int(n_iterations)
