@@ -43,14 +43,18 @@ def _flops(func: Any, shapes: list[tuple[int, ...]]) -> float:
     return 2.0 * b * m * k * n
 
 
-def _median_time(fn: Callable[[], Any], repeats: int) -> float:
-    fn()  # warm-up (allocations, lazy initialisation)
-    times = []
+def _median_times(fns: list[Callable[[], Any]], repeats: int) -> list[float]:
+    # The functions are timed in turn within every repetition, so that a change of load on a shared
+    # machine affects all of them alike instead of biasing their ratio.
+    for fn in fns:
+        fn()  # warm-up (allocations, lazy initialisation)
+    times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        for fn, fn_times in zip(fns, times, strict=True):
+            start = time.perf_counter()
+            fn()
+            fn_times.append(time.perf_counter() - start)
+    return [statistics.median(fn_times) for fn_times in times]
 
 
 def planning_throughput(plan: Callable[[], Any], repeats: int = 20) -> dict[str, float]:
@@ -58,7 +62,7 @@ def planning_throughput(plan: Callable[[], Any], repeats: int = 20) -> dict[str,
     Time one planning call against a replay of its matrix products.
 
     :param plan: Performs one planning call (e.g. ``lambda: model.predict(obs, deterministic=True)``).
-    :param repeats: Timed repetitions; medians are reported.
+    :param repeats: Timed repetitions, planning and replay alternating; medians are reported.
     :return: ``plan_ms`` (median planning time), ``matmul_ms`` (median time of the replayed products),
         ``matmul_fraction`` (``matmul_ms / plan_ms``), ``n_matmuls`` per call, ``gflops_planning``
         (matrix-product GFLOP/s achieved inside planning) and ``gflops_matmul`` (of the replay).
@@ -78,8 +82,7 @@ def planning_throughput(plan: Callable[[], Any], repeats: int = 20) -> dict[str,
             for func, tensors in operands:
                 func(*tensors)
 
-        plan_s = _median_time(plan, repeats)
-        matmul_s = _median_time(replay, repeats)
+        plan_s, matmul_s = _median_times([plan, replay], repeats)
     flops = sum(_flops(func, shapes) for func, shapes, _, _ in calls)
     return {
         "plan_ms": 1000.0 * plan_s,
