@@ -4,6 +4,11 @@
 # Reached mean evaluation return 1000 at 1,500 env steps on 5/5 seeds (median 1,500):
 # python -m sb3_dvpmc.benchmark --env InvertedPendulum-v5 --algos dvpmc sac td3 --seeds 5 \
 #     --budget 6000 --eval-freq 500 --eval-episodes 5 --threshold 1000
+# CEM with the deterministic model (the defaults) kept after the planner x model runs (2 seeds, steps to
+# 1000): MPPI and iCEM tie at a median 1,500, the ensembles take 1,750-2,250 (MPPI's 1/2 seeds), the
+# policy prior 2,500 (command: docs/benchmarks.md, "InvertedPendulum-v5: steps to return 1000"):
+# python -m sb3_dvpmc.benchmark --env InvertedPendulum-v5 --algos dvpmc-cem-det dvpmc-mppi-det ... --seeds 2 \
+#     --budget 3000 --threshold 1000 --stop-at-threshold --out benchmarks/InvertedPendulum-v5-planners-models
 InvertedPendulum-v5:
   policy: 'MlpPolicy'
   n_timesteps: !!float 6e3
