@@ -587,7 +587,8 @@ def plot(out_dir: str, env_id: str, threshold: float | None, algos: Sequence[str
         length = min(len(c) for c in curves)
         steps = np.array([row["timesteps"] for row in curves[0][:length]])
         values = np.array([[row[metric] for row in c[:length]] for c in curves])
-        ax.plot(steps, np.median(values, axis=0), label=f"{algo} (median of {len(curves)} seeds)")
+        seeds = f"{len(curves)} seed" + ("s" if len(curves) != 1 else "")
+        ax.plot(steps, np.median(values, axis=0), label=f"{algo} (median of {seeds})")
         ax.fill_between(steps, values.min(axis=0), values.max(axis=0), alpha=0.2)
     if threshold is not None:
         ax.axhline(threshold, color="gray", linestyle="--", linewidth=1, label=f"threshold {threshold:g}")
