@@ -24,6 +24,15 @@ Pendulum-v1:
   learning_starts: 500
   horizon: 10
 
+# DVPMC's defaults (CEM, deterministic model). Median of 2 seeds, 5 deterministic episodes: 4,439 at 50k
+# (SAC 3,190: x1.39) and 5,678 at 100k (SAC 4,389: x1.29); at 10k CEM 1,354 against MPPI 369 and iCEM 496
+# (seed 0); docs/benchmarks.md, "HalfCheetah-v5, 100k env steps":
+# python -m sb3_dvpmc.benchmark --env HalfCheetah-v5 --algos dvpmc-cem-det sac td3 --seeds 2 --budget 100000 \
+#     --eval-freq 10000 --eval-episodes 5 --workers 1 --ratio-to sac --out benchmarks/HalfCheetah-v5-100k
+HalfCheetah-v5:
+  policy: 'MlpPolicy'
+  n_timesteps: !!float 1e5
+
 # Goal-based (sparse reward) with SB3's HerReplayBuffer, gamma 0.95 as in RL Zoo's HER settings.
 # Success rate >= 0.95 over 20 deterministic episodes at 1,000 env steps on 5/5 seeds (median 1,000;
 # SAC + HER with RL Zoo's settings: 2,500); final success rate at 4,000 steps median 1.00 [0.95-1.00]
