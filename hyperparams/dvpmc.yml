@@ -26,7 +26,8 @@ Pendulum-v1:
 
 # DVPMC's defaults (CEM, deterministic model). Median of 2 seeds, 5 deterministic episodes: 4,439 at 50k
 # (SAC 3,190: x1.39) and 5,678 at 100k (SAC 4,389: x1.29); at 10k (seed 0) CEM 1,354 against MPPI 369 and
-# iCEM 496; the ensemble with CEM 2,391 at 10k (1 seed, 100k not measured); docs/benchmarks.md, "HalfCheetah-v5, 100k env steps":
+# iCEM 496; the ensemble with CEM 2,391 at 10k (1 seed, 100k not measured);
+# docs/benchmarks.md, "HalfCheetah-v5, 100k env steps":
 # python -m sb3_dvpmc.benchmark --env HalfCheetah-v5 --algos dvpmc-cem-det sac td3 --seeds 2 --budget 100000 \
 #     --eval-freq 10000 --eval-episodes 5 --workers 1 --ratio-to sac --out benchmarks/HalfCheetah-v5-100k
 HalfCheetah-v5:
