@@ -7,8 +7,9 @@ Example::
 
 Goal-based envs (Dict observations with a ``desired_goal``, e.g. gymnasium-robotics' FetchReach-v4)
 are detected: every algorithm gets SB3's ``HerReplayBuffer`` (future strategy, 4 goals), SAC gets
-RL Zoo's FetchReach settings, and the metric is the success rate (``info["is_success"]`` at the end
-of each evaluation episode), so ``--threshold`` is a success rate there (e.g. 0.95)::
+RL Zoo's FetchReach settings on every goal env (FetchPush-v4 too: see :data:`GOAL_ALGO_DEFAULTS`),
+and the metric is the success rate (``info["is_success"]`` at the end of each evaluation episode),
+so ``--threshold`` is a success rate there (e.g. 0.95)::
 
     python -m sb3_dvpmc.benchmark --env FetchReach-v4 --algos dvpmc sac --seeds 5 --budget 4000 \
         --eval-episodes 20 --threshold 0.95 --workers 1
@@ -57,6 +58,9 @@ HER_KWARGS: dict[str, Any] = {"n_sampled_goal": 4, "goal_selection_strategy": "f
 #: RL Zoo's SAC + HER hyperparameters for FetchReach (rl_zoo3 hyperparams/sac.yml, ``FetchReach-v1``),
 #: with observation normalisation: ``normalize`` holds ``VecNormalize`` keyword arguments (the Zoo's
 #: ``normalize: True`` would normalise rewards too; with them SAC stayed near 0 success in 4k steps).
+#: They serve FetchPush-v4 as well: the Zoo has no SAC entry for it, and its TQC entry (net_arch
+#: [512, 512, 512], batch_size 2048) took 0.6 s per gradient step on one CPU thread here (200k steps:
+#: about 33 hours), against 7.5 ms with these settings.
 GOAL_ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
     "sac": {
         "buffer_size": 1_000_000,
@@ -486,14 +490,15 @@ def _median_range(values: Sequence[float], fmt: str = "{:.0f}") -> str:
     return f"{med_s} [{rng}]"
 
 
-def return_at(rows: list[dict[str, float]], step: int) -> float:
+def return_at(rows: list[dict[str, float]], step: int, metric: str = "mean_return") -> float:
     """
-    Mean evaluation return of the last evaluation at or before ``step``; NaN if there is none or
-    the run has not got as far as ``step`` (a partial run does not count at later checkpoints).
+    ``metric`` (the mean evaluation return by default) of the last evaluation at or before ``step``;
+    NaN if there is none or the run has not got as far as ``step`` (a partial run does not count at
+    later checkpoints).
     """
     if not rows or rows[-1]["timesteps"] < step:
         return float("nan")
-    before = [row["mean_return"] for row in rows if row["timesteps"] <= step]
+    before = [row[metric] for row in rows if row["timesteps"] <= step]
     return before[-1] if before else float("nan")
 
 
@@ -508,43 +513,45 @@ def summarize(
     """
     Write ``summary.csv`` and ``summary.md`` and return the markdown table.
 
-    :param checkpoints: Env steps at which the table also reports the median return over seeds
-        (and its ratio to the median of the ``ratio_to`` row where present).
+    :param checkpoints: Env steps at which the table also reports the median return over seeds, the
+        median success rate on goal-based envs (and its ratio to the median of the ``ratio_to`` row
+        where present).
     :param ratio_to: Row the checkpoint returns are compared with (``mf_d``, the deterministic base
         policy of MPCMFRL, by default; ``sac`` for the DVPMC benchmarks).
     :param include_partial: Include runs still in progress (see :func:`read_runs`).
     """
     runs = read_runs(out_dir, include_partial)
+    goal = any(_metric(run) == "success_rate" for run in runs.values())  # goal-based runs: success rates
+    at = "success_rate_at" if goal else "return_at"
     rows = []
     for (algo, seed), run in sorted(runs.items()):
         summary: dict[str, Any] = {"algo": algo, "seed": seed, **summarize_run(run, threshold)}
         for step in checkpoints:
-            summary[f"return_at_{step}"] = return_at(run, step)
+            summary[f"{at}_{step}"] = return_at(run, step, _metric(run))
         latency_path = os.path.join(out_dir, "runs", f"{algo}_seed{seed}.json")
         if os.path.exists(latency_path):
             with open(latency_path) as f:
                 summary.update(json.load(f))
         rows.append(summary)
     with open(os.path.join(out_dir, "summary.csv"), "w", newline="") as f:
-        fields = SUMMARY_FIELDS + [f"return_at_{step}" for step in checkpoints]
+        fields = SUMMARY_FIELDS + [f"{at}_{step}" for step in checkpoints]
         writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
 
-    goal = any("final_success_rate" in r for r in rows)  # goal-based runs: one more column
     header = (
         "| algo | seeds | reached | steps to threshold, median [range] | train wall-clock to threshold (s) "
         + ("| final success rate, median [range] " if goal else "")
         + "| final return, median [range] | train wall-clock (s) | ms per predict call, 1 env | ms per predict call, 8 envs "
         "| matmul time / planning time, 8 envs |"
     )
-    header += "".join(f" return at {step:,}, median [range] (x {ratio_to}) |" for step in checkpoints)
+    header += "".join(f" {at.replace('_', ' ')} {step:,}, median [range] (x {ratio_to}) |" for step in checkpoints)
     lines = [header, "|---" * (10 + int(goal) + len(checkpoints)) + "|"]
     rows_of = [name for algo in algos for name, _, _ in VARIANTS.get(algo, [(algo, {}, True)])]  # ablations after their run
     ordered = [a for a in rows_of if any(r["algo"] == a for r in rows)] + sorted({r["algo"] for r in rows} - set(rows_of))
 
     def median_at(algo: str, step: int) -> float:
-        values = [r[f"return_at_{step}"] for r in rows if r["algo"] == algo and np.isfinite(r[f"return_at_{step}"])]
+        values = [r[f"{at}_{step}"] for r in rows if r["algo"] == algo and np.isfinite(r[f"{at}_{step}"])]
         return statistics.median(values) if values else float("nan")
 
     for algo in ordered:
@@ -564,7 +571,8 @@ def summarize(
         for step in checkpoints:
             ratio = median_at(algo, step) / median_at(ratio_to, step)
             ratio_s = f" (x{ratio:.2f})" if np.isfinite(ratio) and median_at(ratio_to, step) > 0 else ""
-            line += f" {_median_range([r[f'return_at_{step}'] for r in sub], '{:.1f}')}{ratio_s} |"
+            fmt = "{:.2f}" if goal else "{:.1f}"
+            line += f" {_median_range([r[f'{at}_{step}'] for r in sub], fmt)}{ratio_s} |"
         lines.append(line)
     table = "\n".join(lines)
     with open(os.path.join(out_dir, "summary.md"), "w") as f:
@@ -623,7 +631,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--algo-kwargs", type=json.loads, default={}, help='JSON per algo, e.g. \'{"dvpmc": {"horizon": 15}}\''
     )
     parser.add_argument(
-        "--checkpoints", type=int, nargs="*", default=[], help="env steps at which to report the median return"
+        "--checkpoints",
+        type=int,
+        nargs="*",
+        default=[],
+        help="env steps at which to report the median return (success rate on goal envs)",
     )
     parser.add_argument("--save-models", action="store_true", help="save the agent (and VecNormalize) at every evaluation")
     parser.add_argument(

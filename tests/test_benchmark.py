@@ -124,6 +124,23 @@ def test_goal_runs_are_judged_by_success_rate():
     assert summary["final_success_rate"] == 0.95 and summary["final_return"] == -2.0
 
 
+def test_goal_checkpoints_report_the_success_rate(tmp_path):
+    runs_dir = tmp_path / "runs"
+    runs_dir.mkdir()
+    header = ",".join(benchmark.GOAL_RUN_FIELDS)
+    # (timesteps, mean_return, success_rate) per evaluation; returns and success rates disagree on purpose
+    for algo, evals in {"dvpmc": [(100, -40.0, 0.2), (200, -10.0, 0.8)], "sac": [(100, -2.0, 0.1), (200, -1.0, 0.4)]}.items():
+        lines = [f"{algo},0,{t},{r},0.0,1.0,1.0,{s}" for t, r, s in evals]
+        (runs_dir / f"{algo}_seed0.csv").write_text("\n".join([header, *lines]) + "\n")
+    table = benchmark.summarize(str(tmp_path), 0.95, ["dvpmc", "sac"], checkpoints=[100, 200], ratio_to="sac")
+    assert "success rate at 200, median [range] (x sac)" in table
+    dvpmc_row = next(line for line in table.splitlines() if line.startswith("| dvpmc "))
+    assert dvpmc_row.endswith("| 0.20 [0.20-0.20] (x2.00) | 0.80 [0.80-0.80] (x2.00) |")
+    with open(tmp_path / "summary.csv") as f:
+        written = {row["algo"]: row for row in csv.DictReader(f)}
+    assert float(written["sac"]["success_rate_at_200"]) == 0.4
+
+
 def test_goal_env_gets_her_and_rl_zoo_sac_settings():
     from stable_baselines3 import HerReplayBuffer
     from stable_baselines3.common.vec_env import VecNormalize
