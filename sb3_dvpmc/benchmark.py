@@ -596,15 +596,20 @@ def plot(out_dir: str, env_id: str, threshold: float | None, algos: Sequence[str
         steps = np.array([row["timesteps"] for row in curves[0][:length]])
         values = np.array([[row[metric] for row in c[:length]] for c in curves])
         seeds = f"{len(curves)} seed" + ("s" if len(curves) != 1 else "")
-        ax.plot(steps, np.median(values, axis=0), label=f"{algo} (median of {seeds})")
+        (line,) = ax.plot(steps, np.median(values, axis=0), label=f"{algo} (median of {seeds})")
         ax.fill_between(steps, values.min(axis=0), values.max(axis=0), alpha=0.2)
+        for curve in curves:  # a seed that went further than the others (a partial run): its own thin line
+            if len(curve) > length:
+                further = curve[length - 1 :]
+                ax.plot([r["timesteps"] for r in further], [r[metric] for r in further], color=line.get_color(), lw=0.8)
     if threshold is not None:
         ax.axhline(threshold, color="gray", linestyle="--", linewidth=1, label=f"threshold {threshold:g}")
     ax.set_xlabel("environment steps")
     success = metric == "success_rate"
     # Deterministic evaluations, except rows that sample the policy on purpose (MF(S)).
     ax.set_ylabel("success rate (deterministic evaluation)" if success else "mean evaluation return")
-    ax.set_title(f"{env_id}: median over seeds, band from min to max")
+    title = f"{env_id}: median over seeds, band from min to max"
+    ax.set_title(title + "\n(thin lines: seeds that ran further than the others)", fontsize=10)
     ax.legend(loc="best")
     ax.grid(alpha=0.3)
     fig.tight_layout()
