@@ -590,6 +590,7 @@ def plot(out_dir: str, env_id: str, threshold: float | None, algos: Sequence[str
     runs = read_runs(out_dir, include_partial)
     fig, ax = plt.subplots(figsize=(7, 4.5))
     metric = _metric(next(iter(runs.values()), []))
+    thin = False
     for algo in sorted({a for a, _ in runs}, key=lambda a: (a not in algos, a)):
         curves = [run for (a, _), run in runs.items() if a == algo]
         length = min(len(c) for c in curves)
@@ -602,6 +603,7 @@ def plot(out_dir: str, env_id: str, threshold: float | None, algos: Sequence[str
             if len(curve) > length:
                 further = curve[length - 1 :]
                 ax.plot([r["timesteps"] for r in further], [r[metric] for r in further], color=line.get_color(), lw=0.8)
+                thin = True
     if threshold is not None:
         ax.axhline(threshold, color="gray", linestyle="--", linewidth=1, label=f"threshold {threshold:g}")
     ax.set_xlabel("environment steps")
@@ -609,7 +611,7 @@ def plot(out_dir: str, env_id: str, threshold: float | None, algos: Sequence[str
     # Deterministic evaluations, except rows that sample the policy on purpose (MF(S)).
     ax.set_ylabel("success rate (deterministic evaluation)" if success else "mean evaluation return")
     title = f"{env_id}: median over seeds, band from min to max"
-    ax.set_title(title + "\n(thin lines: seeds that ran further than the others)", fontsize=10)
+    ax.set_title(title + ("\n(thin lines: seeds that ran further than the others)" if thin else ""), fontsize=10)
     ax.legend(loc="best")
     ax.grid(alpha=0.3)
     fig.tight_layout()
