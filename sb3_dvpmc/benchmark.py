@@ -569,8 +569,9 @@ def summarize(
             f"| {_median_range([r.get('matmul_fraction_batch8', float('nan')) for r in sub], '{:.2f}')} |"
         )
         for step in checkpoints:
-            ratio = median_at(algo, step) / median_at(ratio_to, step)
-            ratio_s = f" (x{ratio:.2f})" if np.isfinite(ratio) and median_at(ratio_to, step) > 0 else ""
+            ref = median_at(ratio_to, step)  # a ratio only to a positive reference (a success rate may be 0)
+            ratio = median_at(algo, step) / ref if ref > 0 else float("nan")
+            ratio_s = f" (x{ratio:.2f})" if np.isfinite(ratio) else ""
             fmt = "{:.2f}" if goal else "{:.1f}"
             line += f" {_median_range([r[f'{at}_{step}'] for r in sub], fmt)}{ratio_s} |"
         lines.append(line)

@@ -139,6 +139,10 @@ def test_goal_checkpoints_report_the_success_rate(tmp_path):
     with open(tmp_path / "summary.csv") as f:
         written = {row["algo"]: row for row in csv.DictReader(f)}
     assert float(written["sac"]["success_rate_at_200"]) == 0.4
+    # A reference success rate of 0 gives no ratio (and no ZeroDivisionError).
+    (runs_dir / "sac_seed0.csv").write_text(f"{header}\nsac,0,100,-2.0,0.0,1.0,1.0,0.0\n")
+    table = benchmark.summarize(str(tmp_path), 0.95, ["dvpmc", "sac"], checkpoints=[100], ratio_to="sac")
+    assert next(line for line in table.splitlines() if line.startswith("| dvpmc ")).endswith("| 0.20 [0.20-0.20] |")
 
 
 def test_goal_env_gets_her_and_rl_zoo_sac_settings():
