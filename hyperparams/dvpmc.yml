@@ -48,3 +48,16 @@ FetchReach-v4:
   gamma: 0.95
   replay_buffer_class: HerReplayBuffer
   replay_buffer_kwargs: "dict(goal_selection_strategy='future', n_sampled_goal=4)"
+
+# Goal-based, pushing a block: success rate over 20 deterministic episodes at 50k / 200k env steps:
+# seed 0 0.20 / 0.90, seed 1 0.05 at 50k, 0.80 at 100k (stopped at 110k); SAC + HER (FetchReach settings)
+# 0.05 / 0.05 on both seeds (docs/benchmarks.md, "FetchPush-v4, 200k env steps"):
+# python -m sb3_dvpmc.benchmark --env FetchPush-v4 --algos dvpmc --seeds 2 --budget 200000 \
+#     --eval-freq 10000 --eval-episodes 20 --threshold 0.95 --workers 1 --algo-kwargs '{"dvpmc": {"gamma": 0.95}}' \
+#     --out benchmarks/FetchPush-v4
+FetchPush-v4:
+  policy: 'MultiInputPolicy'
+  n_timesteps: !!float 2e5
+  gamma: 0.95
+  replay_buffer_class: HerReplayBuffer
+  replay_buffer_kwargs: "dict(goal_selection_strategy='future', n_sampled_goal=4)"
