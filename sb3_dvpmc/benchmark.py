@@ -522,7 +522,7 @@ def summarize(
     """
     runs = read_runs(out_dir, include_partial)
     goal = any(_metric(run) == "success_rate" for run in runs.values())  # goal-based runs: success rates
-    at = "success_rate_at" if goal else "return_at"
+    at, at_fmt = ("success_rate_at", "{:.2f}") if goal else ("return_at", "{:.1f}")
     rows = []
     for (algo, seed), run in sorted(runs.items()):
         summary: dict[str, Any] = {"algo": algo, "seed": seed, **summarize_run(run, threshold)}
@@ -572,8 +572,7 @@ def summarize(
             ref = median_at(ratio_to, step)  # a ratio only to a positive reference (a success rate may be 0)
             ratio = median_at(algo, step) / ref if ref > 0 else float("nan")
             ratio_s = f" (x{ratio:.2f})" if np.isfinite(ratio) else ""
-            fmt = "{:.2f}" if goal else "{:.1f}"
-            line += f" {_median_range([r[f'{at}_{step}'] for r in sub], fmt)}{ratio_s} |"
+            line += f" {_median_range([r[f'{at}_{step}'] for r in sub], at_fmt)}{ratio_s} |"
         lines.append(line)
     table = "\n".join(lines)
     with open(os.path.join(out_dir, "summary.md"), "w") as f:
