@@ -1,13 +1,8 @@
-# MPCMFRL hyperparameters, one entry per benchmark env (RL Zoo format). The base learner is
-# sb3-contrib TRPO with RL Zoo's MuJoCo settings (rl_zoo3/hyperparams/trpo.yml: normalised
-# observations and rewards, 2 envs, n_steps 1024, batch 128, 20 critic updates, cg_max_steps 25);
-# the lookahead uses MPCMFRL's defaults (H 5, N 128, E 8). These are the settings of
-# `python -m sb3_dvpmc.benchmark --algos mpcmfrl`; results and commands: docs/benchmarks.md.
+# MPCMFRL hyperparameters, one entry per benchmark env (RL Zoo format). The base learner is sb3-contrib TRPO with
+# RL Zoo's MuJoCo settings (rl_zoo3/hyperparams/trpo.yml); the lookahead uses MPCMFRL's defaults (H 5, N 128, E 8).
 
-# At 100k steps, median of 3 seeds over 10 episodes: lookahead -4.4 against MF(D) (the TRPO policy's
-# mean action) -6.0 and MF(S) -7.7; with PPO as base_algo -5.8 against -5.9:
-# python -m sb3_dvpmc.benchmark --env Reacher-v5 --algos mpcmfrl mpcmfrl_ppo --seeds 3 \
-#     --budget 100000 --eval-freq 10000 --eval-episodes 10
+# TRPO base, MPC-MFRL against its own policy and the paper's ablations.
+# docs/benchmarks.md, "Reacher-v5, 100k steps, 3 seeds"
 Reacher-v5: &trpo-mujoco
   normalize: true
   n_envs: 2
@@ -25,18 +20,15 @@ Reacher-v5: &trpo-mujoco
   learning_rate: !!float 1e-3
   horizon: 5
 
-# At 300k steps, seed 0 only, 10 episodes: lookahead 137.6 against MF(D) 121.4 (x1.13):
-# python -m sb3_dvpmc.benchmark --env Swimmer-v5 --algos mpcmfrl --seeds 1 \
-#     --budget 300000 --eval-freq 50000 --eval-episodes 10 --save-models
+# TRPO base with the Zoo's Swimmer discount.
+# docs/benchmarks.md, "Swimmer-v5, 300k steps, 1 seed"
 Swimmer-v5:
   <<: *trpo-mujoco
   n_timesteps: !!float 3e5
   gamma: 0.9999
 
-# At 500k steps, median of 2 seeds over 10 episodes: lookahead 4,785 against MF(D) 4,304 (x1.11);
-# at 100k 2,059 against 1,337 (x1.54):
-# python -m sb3_dvpmc.benchmark --env HalfCheetah-v5 --algos mpcmfrl --seeds 2 \
-#     --budget 500000 --eval-freq 50000 --eval-episodes 10 --save-models
+# TRPO base with the Zoo's HalfCheetah target KL.
+# docs/benchmarks.md, "HalfCheetah-v5, 500k steps, 2 seeds"
 HalfCheetah-v5:
   <<: *trpo-mujoco
   n_timesteps: !!float 5e5

@@ -12,6 +12,8 @@ with the key and the file named (:func:`check_hyperparams_keys`).
 Adding an algorithm is one :class:`ZooAlgorithm` in :func:`_algorithms` plus ``hyperparams/<name>.yml``.
 """
 
+import argparse
+import copy
 import inspect
 import os
 from collections.abc import Callable
@@ -24,6 +26,7 @@ import rl_zoo3.exp_manager
 import rl_zoo3.hyperparams_opt
 import rl_zoo3.utils
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_dvpmc
 
@@ -222,11 +225,30 @@ def register() -> None:
 
 
 # ----------------------------------------------------------------------------- hyperparameter files
-def _entries(path: Path) -> dict[str, Any]:
+def read_entries(path: Path) -> dict[str, Any]:
+    """
+    The entries of a hyperparameter file by env id (empty if the file does not exist).
+
+    :param path: The yml file.
+    """
     import yaml
 
+    if not path.is_file():
+        return {}
     with open(path) as f:
         return yaml.safe_load(f) or {}
+
+
+def find_entry(path: Path, env_id: str) -> dict[str, Any] | None:
+    """
+    The entry the Zoo uses for ``env_id``: the env's own, else the file's ``default`` entry, else ``None``.
+
+    :param path: The yml file.
+    :param env_id: Gymnasium id of the env.
+    """
+    entries = read_entries(path)
+    entry = entries.get(env_id, entries.get("default"))
+    return None if entry is None else dict(entry)
 
 
 def default_hyperparams_file(algo: str, env_id: str) -> str | None:
@@ -243,7 +265,7 @@ def default_hyperparams_file(algo: str, env_id: str) -> str | None:
     path = HYPERPARAMS_DIR / f"{algo}.yml"
     if algo in ZOO_ALGORITHMS:
         return str(path)
-    if path.is_file() and env_id in _entries(path):
+    if env_id in read_entries(path):
         return str(path)
     return None
 
@@ -268,7 +290,12 @@ def accepted_keys(algo: str, hyperparams: dict[str, Any]) -> set[str]:
 
 
 def check_hyperparams_keys(
-    algo: str, env_id: str, hyperparams: dict[str, Any], config: str, custom_keys: set[str] | None = None
+    algo: str,
+    env_id: str,
+    hyperparams: dict[str, Any],
+    config: str,
+    custom_keys: set[str] | None = None,
+    custom_flag: str = "-params",
 ) -> None:
     """
     Refuse a hyperparameter entry with a key that neither the algorithm nor the Zoo accepts.
@@ -277,13 +304,14 @@ def check_hyperparams_keys(
     :param env_id: The env whose entry it is.
     :param hyperparams: The entry, after the ``-params`` overrides.
     :param config: The hyperparameter file the entry comes from (named in the error).
-    :param custom_keys: Keys given on the command line with ``-params`` (named as such in the error).
+    :param custom_keys: Keys given on the command line with ``custom_flag`` (named as such in the error).
+    :param custom_flag: The command-line flag that gave ``custom_keys``.
     :raises ValueError: Naming the unknown keys, their origin and the accepted keys.
     """
     custom_keys = custom_keys or set()
     for key in hyperparams:
         if key in COMMAND_LINE_KEYS:
-            origin = "-params" if key in custom_keys else f"the {env_id!r} entry of {config}"
+            origin = custom_flag if key in custom_keys else f"the {env_id!r} entry of {config}"
             raise ValueError(
                 f"Hyperparameter {key!r} in {origin} is set by the Zoo from the command line: "
                 f"use {COMMAND_LINE_KEYS[key]} instead."
@@ -296,7 +324,7 @@ def check_hyperparams_keys(
         if from_file:
             origins.append(f"{from_file} in the {env_id!r} entry of {config}")
         if from_params:
-            origins.append(f"{from_params} given with -params")
+            origins.append(f"{from_params} given with {custom_flag}")
         raise ValueError(
             f"Unknown {algo} hyperparameter(s) {' and '.join(origins)}; accepted keys: "
             f"{sorted(accepted_keys(algo, hyperparams))}"
@@ -329,3 +357,31 @@ class ExperimentManager(rl_zoo3.exp_manager.ExperimentManager):
         hyperparams, saved_hyperparams = super().read_hyperparameters()
         check_hyperparams_keys(self.algo, self.env_name.gym_id, hyperparams, self.config, set(self.custom_hyperparams or {}))
         return hyperparams, saved_hyperparams
+
+
+def build_model(
+    algo: str, env_id: str, hyperparams: dict[str, Any], seed: int, config: str, custom_keys: set[str] | None = None
+) -> tuple[BaseAlgorithm, list[BaseCallback]]:
+    """
+    A model built from a hyperparameter entry as rl_zoo3's ``train`` builds it (the same key translation:
+    ``normalize``, ``n_envs``, ``dict(...)`` strings, schedules, action noise, wrappers), without a log folder.
+    ``n_timesteps`` is ignored: the caller decides how long to train.
+
+    :param algo: Zoo name of the algorithm.
+    :param env_id: Gymnasium id of the env.
+    :param hyperparams: The entry, with any overrides already applied (not modified).
+    :param seed: Seed of the algorithm and of the training envs.
+    :param config: The file the entry comes from (named in errors).
+    :param custom_keys: Keys that are overrides, named as coming from ``--algo-kwargs`` in errors.
+    :return: The model (verbose 0) and the callbacks that the entry asks for.
+    :raises ValueError: For a key that neither the algorithm nor the Zoo accepts.
+    """
+    register()
+    check_hyperparams_keys(algo, env_id, hyperparams, config, custom_keys, custom_flag="--algo-kwargs")
+    manager = ExperimentManager(argparse.Namespace(), algo, env_id, "", seed=seed, verbose=0, config=config)
+    # The Zoo's own preprocessing mutates the entry (and its nested dicts): give it a copy.
+    entry = {"n_timesteps": 0, **copy.deepcopy(hyperparams)}
+    kwargs, manager.env_wrapper, callbacks, manager.vec_env_wrapper = manager._preprocess_hyperparams(entry)
+    env = manager.create_envs(manager.n_envs, no_log=True)
+    kwargs = manager._preprocess_action_noise(kwargs, dict(hyperparams), env)
+    return rl_zoo3.utils.ALGOS[algo](env=env, seed=seed, verbose=0, **kwargs), callbacks

@@ -315,16 +315,28 @@ def test_hyperparams_ship_from_the_single_top_level_folder() -> None:
     assert "hyperparams/*.yml" in config["options.package_data"]["sb3_dvpmc"]
 
 
+HYPERPARAMS_FILES = sorted((REPO_ROOT / "hyperparams").glob("*.yml"))
+
+
 def _entries() -> list[tuple[str, str]]:
-    return [
-        (path.stem, env_id)
-        for path in sorted((REPO_ROOT / "hyperparams").glob("*.yml"))
-        for env_id in yaml.safe_load(path.read_text())
-    ]
+    """(file name, entry name) of every entry of every hyperparameter file."""
+    return [(path.name, env_id) for path in HYPERPARAMS_FILES for env_id in yaml.safe_load(path.read_text())]
 
 
-@pytest.mark.parametrize("path", sorted((REPO_ROOT / "hyperparams").glob("*.yml")), ids=lambda path: path.name)
-def test_every_entry_says_what_it_reached_and_how(path: Path) -> None:
+def _headings(markdown: str) -> set[str]:
+    """The section headings of a markdown page (not the comment lines of its code blocks)."""
+    headings, in_code = set(), False
+    for line in markdown.splitlines():
+        in_code ^= line.startswith("```")
+        if not in_code and re.match(r"#+ ", line):
+            headings.add(line.lstrip("#").strip())
+    return headings
+
+
+@pytest.mark.parametrize("path", HYPERPARAMS_FILES, ids=lambda path: path.name)
+def test_every_entry_points_to_its_benchmark_section(path: Path) -> None:
+    """Numbers and commands live in docs/benchmarks.md; an entry's comment says what it is for and where."""
+    sections = _headings((REPO_ROOT / "docs" / "benchmarks.md").read_text())
     lines = path.read_text().splitlines()
     for env_id in yaml.safe_load(path.read_text()):
         # The entry's key line, possibly with a YAML anchor (``Env-v5: &defaults``).
@@ -334,9 +346,11 @@ def test_every_entry_says_what_it_reached_and_how(path: Path) -> None:
             if not line.startswith("#"):
                 break
             comment.append(line)
-        text = " ".join(comment)
-        assert "python -m sb3_dvpmc." in text, f"{path.name}: {env_id} has no comment with the command that measured it"
-        assert re.search(r"\d", text), f"{path.name}: the {env_id} entry's comment gives no result"
+        assert 1 <= len(comment) <= 2, f"{path.name}: {env_id}: one line on what it is for, one pointing to its section"
+        pointer = re.search(r'docs/benchmarks\.md, "([^"]+)"', " ".join(comment))
+        assert pointer, f'{path.name}: {env_id} does not point to docs/benchmarks.md, "<section heading>"'
+        assert pointer.group(1) in sections, f"{path.name}: {env_id}: docs/benchmarks.md has no section {pointer.group(1)!r}"
+    assert not re.search(r"sb3_dvpmc\.benchmark --", path.read_text()), f"{path.name}: commands belong in docs/benchmarks.md"
 
 
 def make_manager(tmp_path: Path, algo: str, env_id: str, **kwargs: Any) -> zoo.ExperimentManager:
@@ -358,16 +372,23 @@ def assert_configured(actual: Any, value: Any, key: str) -> None:
         assert actual == value, key
 
 
-@pytest.mark.parametrize(("algo", "env_id"), _entries())
-def test_every_entry_builds_its_model(algo: str, env_id: str, tmp_path: Path) -> None:
-    manager = make_manager(tmp_path, algo, env_id)
-    assert manager.config == str(zoo.HYPERPARAMS_DIR / f"{algo}.yml")
+@pytest.mark.parametrize(("file", "env_id"), _entries())
+def test_every_entry_builds_its_model(file: str, env_id: str, tmp_path: Path) -> None:
+    from sb3_dvpmc.benchmark.protocol import ALGOS
+
+    path = REPO_ROOT / "hyperparams" / file
+    algo = ALGOS.get(path.stem, path.stem)  # mpcmfrl_ppo.yml: MPCMFRL over PPO, `--algo mpcmfrl -conf <file>`
+    if algo == path.stem:
+        assert make_manager(tmp_path, algo, env_id).config == str(zoo.HYPERPARAMS_DIR / file)
+    # A file's `default` entry serves every env without its own: build it on one.
+    env = "Reacher-v5" if env_id == "default" else env_id
+    manager = make_manager(tmp_path, algo, env, config=str(zoo.HYPERPARAMS_DIR / file))
     results = manager.setup_experiment()  # the Zoo's own parsing and construction, no training
     assert results is not None
     model, saved = results
     assert type(model) is rl_zoo3.ALGOS[algo]
-    assert model.env.unwrapped.envs[0].spec.id == env_id  # type: ignore[union-attr]
-    entry = yaml.safe_load((REPO_ROOT / "hyperparams" / f"{algo}.yml").read_text())[env_id]
+    assert model.env.unwrapped.envs[0].spec.id == env  # type: ignore[union-attr]
+    entry = yaml.safe_load(path.read_text())[env_id]
     assert dict(saved) == entry
     for key, value in entry.items():
         if key in zoo.ZOO_KEYS or key == "policy":

@@ -1,0 +1,321 @@
+"""
+The benchmark protocol: building each algorithm from its ``hyperparams/<algo>.yml`` entry, training
+one (algorithm, seed) with periodic deterministic evaluations, and timing its actions.
+"""
+
+import os
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from functools import cache, partial
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_dvpmc import zoo
+from sb3_dvpmc.benchmark import runs
+
+#: Benchmark algorithms and their Zoo algorithm; the settings of each are ``hyperparams/<name>.yml``.
+ALGOS = {"dvpmc": "dvpmc", "sac": "sac", "td3": "td3", "mpcmfrl": "mpcmfrl", "mpcmfrl_ppo": "mpcmfrl"}
+#: Rows evaluated on each run: (row name, acting settings for ``model.set_acting``, deterministic).
+#: The MPCMFRL ablations only change how the trained agent acts (Hong, Pajarinen & Peters 2019, Sec. 4.5-4.7), so one
+#: training run gives MPC-MFRL, MF(D), MF(S), Z = U and greedy selection side by side.
+VARIANTS: dict[str, list[tuple[str, dict[str, Any], bool]]] = {
+    "mpcmfrl": [
+        ("mpcmfrl", dict(lookahead=True), True),
+        ("mf_d", dict(lookahead=False), True),
+        ("mf_s", dict(lookahead=False), False),
+        ("mpcmfrl_uniform", dict(lookahead=True, sampler="uniform"), True),
+        ("mpcmfrl_greedy", dict(lookahead=True, selection="greedy"), True),
+    ],
+    "mpcmfrl_ppo": [("mpcmfrl_ppo", dict(lookahead=True), True), ("ppo_d", dict(lookahead=False), True)],
+}
+#: Algorithms that act by planning through a model (their matmul fraction is reported).
+PLANNED = ("dvpmc", "mpcmfrl", "mpcmfrl_ppo")
+
+
+def base_algo(row: str) -> str:
+    """The algorithm of a row name: ``"<algo>-<label>"`` (e.g. ``dvpmc-mppi-ensemble``) is ``<algo>``
+    with the ``--algo-kwargs`` given for the full name, so several settings of one algorithm can run
+    side by side in one benchmark folder.
+
+    :param row: The row name.
+    :raises ValueError: For an unknown algorithm.
+    """
+    name = row.split("-", 1)[0]
+    if name not in ALGOS:
+        raise ValueError(f"Unknown algo {row!r}; supported: {sorted(ALGOS)}, optionally followed by '-<label>'")
+    return name
+
+
+def variants(row: str) -> list[tuple[str, dict[str, Any], bool]]:
+    """The rows one training run of ``row`` is evaluated as (see :data:`VARIANTS`); the first is ``row`` itself.
+
+    :param row: The row name.
+    """
+    return VARIANTS.get(row, [(row, {}, True)])
+
+
+@cache
+def is_goal_env(env_id: str) -> bool:
+    """Whether ``env_id`` is goal-based (Dict observations with a ``desired_goal``); judged by success rate.
+
+    :param env_id: Gymnasium id (gymnasium-robotics' envs are registered first).
+    """
+    import gymnasium as gym
+
+    zoo.register()
+    env = gym.make(env_id)
+    space = env.observation_space
+    env.close()
+    return isinstance(space, gym.spaces.Dict) and "desired_goal" in space.spaces
+
+
+def hyperparams(row: str, env_id: str, overrides: dict[str, Any]) -> tuple[str, dict[str, Any], str]:
+    """The settings of a row: its algorithm's ``hyperparams/<algo>.yml`` entry for ``env_id`` (or the
+    file's ``default`` entry, as in the Zoo; without either, the algorithm's defaults), updated by
+    ``overrides``, checked for keys the algorithm does not accept.
+
+    :param row: The row name.
+    :param env_id: Gymnasium id.
+    :param overrides: The row's ``--algo-kwargs``.
+    :return: The Zoo algorithm, the hyperparameters (Zoo format) and the file.
+    :raises ValueError: Naming an unknown algorithm or key.
+    """
+    name = base_algo(row)
+    config = str(zoo.HYPERPARAMS_DIR / f"{name}.yml")
+    entry = zoo.find_entry(zoo.HYPERPARAMS_DIR / f"{name}.yml", env_id)
+    if entry is None:
+        entry = {"policy": "MultiInputPolicy" if is_goal_env(env_id) else "MlpPolicy"}
+    settings = {**entry, **overrides}
+    zoo.register()
+    zoo.check_hyperparams_keys(ALGOS[name], env_id, settings, config, set(overrides), custom_flag="--algo-kwargs")
+    return ALGOS[name], settings, config
+
+
+def make_algo(row: str, env_id: str, seed: int, overrides: dict[str, Any]) -> tuple[Any, list[BaseCallback]]:
+    """Build a row's algorithm on its training envs from :func:`hyperparams`, as the Zoo builds it.
+
+    :param row: The row name.
+    :param env_id: Gymnasium id.
+    :param seed: Seed of the algorithm and its envs.
+    :param overrides: The row's ``--algo-kwargs``.
+    :return: The model and the callbacks its entry asks for.
+    """
+    algo, settings, config = hyperparams(row, env_id, overrides)
+    return zoo.build_model(algo, env_id, settings, seed, config, set(overrides))
+
+
+def evaluate(model: Any, eval_env: Any, n_episodes: int, deterministic: bool = True) -> tuple[list[float], float]:
+    """Episode returns, and the fraction of episodes whose final info has ``is_success`` (NaN if none reports it).
+
+    :param model: The model to evaluate.
+    :param eval_env: A VecEnv of ``n_episodes`` envs (a frozen ``VecNormalize`` where the model trains on one).
+    :param n_episodes: Number of episodes.
+    :param deterministic: Deterministic actions (``False`` only for rows that sample on purpose, MF(S)).
+    """
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import sync_envs_normalization
+
+    if model.get_vec_normalize_env() is not None:
+        sync_envs_normalization(model.get_env(), eval_env)
+    successes: list[float] = []
+
+    def on_step(locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+        if locals_["done"] and "is_success" in locals_["info"]:
+            successes.append(float(locals_["info"]["is_success"]))
+
+    returns, _ = evaluate_policy(
+        model, eval_env, n_episodes, deterministic=deterministic, return_episode_rewards=True, callback=on_step
+    )
+    assert isinstance(returns, list)
+    return [float(r) for r in returns], float(np.mean(successes)) if successes else float("nan")
+
+
+@contextmanager
+def acting(model: Any, settings: dict[str, Any]) -> Iterator[None]:
+    """Act with ``settings`` (``model.set_acting``, the one way to change how a trained model acts)
+    inside the block, and with the previous settings again after it.
+
+    :param model: A trained model.
+    :param settings: Acting settings; empty: no change.
+    """
+    previous = {key: getattr(model, key) for key in settings}
+    if settings:
+        model.set_acting(**settings)
+    try:
+        yield
+    finally:
+        if settings:
+            model.set_acting(**previous)
+
+
+def timing(model: Any, row: str, env_id: str, matmul_batches: Sequence[int] = (8,), n_calls: int = 50) -> dict[str, float]:
+    """Mean ms per ``predict(deterministic=True)`` call on 1 and 8 real observations and, for planners,
+    the share of one call that its matrix products alone take (:func:`~sb3_dvpmc.common.profiling.planning_throughput`).
+
+    :param model: A trained model.
+    :param row: The row name.
+    :param env_id: Gymnasium id of the observations.
+    :param matmul_batches: The batch sizes whose matmul share is measured.
+    :param n_calls: Timed calls per batch size (after one untimed call).
+    :return: ``act_ms_batch<n>`` and, for planners, ``matmul_fraction_batch<n>``.
+    """
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_dvpmc.common.profiling import planning_throughput
+
+    result = {}
+    for n in (1, 8):
+        env = make_vec_env(env_id, n_envs=n, seed=12345)
+        predict = partial(model.predict, env.reset(), deterministic=True)
+        env.close()
+        predict()
+        start = time.perf_counter()
+        for _ in range(n_calls):
+            predict()
+        result[f"act_ms_batch{n}"] = 1000.0 * (time.perf_counter() - start) / n_calls
+        if n in matmul_batches and base_algo(row) in PLANNED:
+            result[f"matmul_fraction_batch{n}"] = planning_throughput(predict)["matmul_fraction"]
+    return result
+
+
+def measure_latency(
+    env_id: str, rows: Sequence[str], out_dir: str, algo_kwargs: dict[str, Any], warmup_steps: int = 1000
+) -> str:
+    """Time each row's actions at 1 and 8 envs after ``warmup_steps`` of training (so the models are
+    fitted), with one torch thread; meant for an otherwise idle machine. Writes ``latency.md``.
+
+    :param env_id: Gymnasium id.
+    :param rows: Row names.
+    :param out_dir: The benchmark folder.
+    :param algo_kwargs: ``--algo-kwargs`` by row name.
+    :param warmup_steps: Training steps before timing.
+    :return: The markdown table.
+    """
+    import torch as th
+
+    th.set_num_threads(1)
+    lines = [
+        "| algo | ms per predict call, 1 env | ms per predict call, 8 envs | matmul time / planning time, 1 env "
+        "| matmul time / planning time, 8 envs |",
+        "|---|---|---|---|---|",
+    ]
+    for row in rows:
+        model, _ = make_algo(row, env_id, 0, algo_kwargs.get(row, {}))
+        model.learn(warmup_steps)
+        t = timing(model, row, env_id, matmul_batches=(1, 8))
+        keys = ("act_ms_batch1", "act_ms_batch8", "matmul_fraction_batch1", "matmul_fraction_batch8")
+        cells = [f"{t[key]:.2f}" if key in t else "-" for key in keys]
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    with open(os.path.join(out_dir, "latency.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return "\n".join(lines)
+
+
+@dataclass
+class RunConfig:
+    """One benchmark run and the shared protocol.
+
+    :param algo: Row name.
+    :param seed: Seed of the algorithm and its training envs (evaluation envs: ``10000 + seed``).
+    :param env_id: Gymnasium id.
+    :param budget: Env steps to train.
+    :param eval_freq: Env steps between evaluations.
+    :param eval_episodes: Deterministic episodes per evaluation, run side by side.
+    :param out_dir: The benchmark folder.
+    :param algo_kwargs: The row's ``--algo-kwargs``.
+    :param save_models: Save the agent (and its ``VecNormalize``) at every evaluation.
+    :param stop_at: End the run at the first evaluation whose metric reaches this (``None``: the budget).
+    """
+
+    algo: str
+    seed: int
+    env_id: str
+    budget: int
+    eval_freq: int
+    eval_episodes: int
+    out_dir: str
+    algo_kwargs: dict[str, Any] = field(default_factory=dict)
+    save_models: bool = False
+    stop_at: float | None = None
+
+
+class PeriodicEval(BaseCallback):
+    """Evaluates every row of a run every ``cfg.eval_freq`` env steps and appends the results to the run
+    files; training wall-clock excludes the evaluations.
+
+    :param cfg: The run.
+    :param eval_env: The evaluation VecEnv, one env per episode.
+    """
+
+    def __init__(self, cfg: RunConfig, eval_env: Any) -> None:
+        super().__init__()
+        self.cfg, self.eval_env = cfg, eval_env
+        self.goal = is_goal_env(cfg.env_id)
+        self.next_eval, self.eval_time, self.start = cfg.eval_freq, 0.0, time.perf_counter()
+
+    def _on_step(self) -> bool:
+        cfg = self.cfg
+        if self.num_timesteps < self.next_eval:
+            return True
+        self.next_eval += cfg.eval_freq
+        if cfg.save_models:  # checkpoints let other acting settings be evaluated on the same agents later
+            stem = os.path.join(cfg.out_dir, "runs", f"{cfg.algo}_seed{cfg.seed}_{self.num_timesteps}")
+            self.model.save(stem + ".zip")
+            vec_normalize = self.model.get_vec_normalize_env()
+            if vec_normalize is not None:
+                vec_normalize.save(stem + "_vecnormalize.pkl")
+        first_metric = -float("inf")
+        for i, (name, settings, deterministic) in enumerate(variants(cfg.algo)):
+            t0 = time.perf_counter()
+            with acting(self.model, settings):
+                returns, success_rate = evaluate(self.model, self.eval_env, cfg.eval_episodes, deterministic)
+            eval_wall = time.perf_counter() - t0
+            self.eval_time += eval_wall
+            row: dict[str, Any] = {
+                "algo": name,
+                "seed": cfg.seed,
+                "timesteps": self.num_timesteps,
+                "mean_return": float(np.mean(returns)),
+                "std_return": float(np.std(returns)),
+                "train_wall_s": time.perf_counter() - self.start - self.eval_time,
+                "eval_wall_s": eval_wall,
+            }
+            if self.goal:
+                row["success_rate"] = success_rate
+            runs.append_row(runs.run_path(cfg.out_dir, name, cfg.seed), row)
+            if i == 0:
+                first_metric = success_rate if self.goal else row["mean_return"]
+        # Steps to threshold are known once the run's own row reaches it; the rest would be spent on evaluations.
+        return cfg.stop_at is None or first_metric < cfg.stop_at
+
+
+def run_one(cfg: RunConfig) -> str:
+    """Train one (row, seed) with periodic evaluations, unless it is finished or claimed by another process.
+
+    :param cfg: The run.
+    :return: The path of its (first) run file.
+    """
+    import torch as th
+
+    th.set_num_threads(1)
+    paths = [runs.run_path(cfg.out_dir, name, cfg.seed) for name, _, _ in variants(cfg.algo)]
+    claim_path = runs.run_path(cfg.out_dir, cfg.algo, cfg.seed, ".claim")
+    if os.path.exists(paths[0]) or not runs.claim(claim_path):
+        return paths[0]  # finished already, or being run by another benchmark process on the same folder
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    model, callbacks = make_algo(cfg.algo, cfg.env_id, cfg.seed, cfg.algo_kwargs)
+    eval_env = make_vec_env(cfg.env_id, n_envs=cfg.eval_episodes, seed=10_000 + cfg.seed)
+    if model.get_vec_normalize_env() is not None:  # true returns, with the training env's observation statistics
+        eval_env = VecNormalize(eval_env, training=False, norm_reward=False)
+    for path in paths:  # an interrupted run restarts from scratch
+        if os.path.exists(path + ".partial"):
+            os.remove(path + ".partial")
+    model.learn(cfg.budget, callback=[*callbacks, PeriodicEval(cfg, eval_env)])
+    runs.finish(paths, claim_path, timing(model, cfg.algo, cfg.env_id))
+    return paths[0]

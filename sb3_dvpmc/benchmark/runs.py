@@ -1,0 +1,100 @@
+"""
+Run storage: one CSV per (row, seed) in ``<out>/runs/``, appended to ``<row>_seed<k>.csv.partial`` at
+every evaluation and renamed to ``.csv`` when the run is complete, with the run's timing in ``.json``;
+a ``.claim`` file names the process running it, so several benchmark commands can share one folder.
+"""
+
+import csv
+import json
+import os
+from typing import Any
+
+RUN_FIELDS = ["algo", "seed", "timesteps", "mean_return", "std_return", "train_wall_s", "eval_wall_s"]
+GOAL_RUN_FIELDS = [*RUN_FIELDS, "success_rate"]
+#: The evaluations of every run, keyed by (row name, seed).
+Runs = dict[tuple[str, int], list[dict[str, float]]]
+
+
+def run_path(out_dir: str, name: str, seed: int, suffix: str = ".csv") -> str:
+    """The file of one run.
+
+    :param out_dir: The benchmark folder.
+    :param name: Row name (an algorithm, a labelled setting or an ablation row).
+    :param seed: The run's seed.
+    :param suffix: ``.csv`` (evaluations), ``.json`` (timing) or ``.claim``.
+    """
+    return os.path.join(out_dir, "runs", f"{name}_seed{seed}{suffix}")
+
+
+def claim(path: str) -> bool:
+    """Atomically claim a run for this process, taking over the claim of a process that died.
+
+    :param path: The claim file.
+    :return: Whether this process now owns the run.
+    """
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            with open(path) as f:
+                owner = f.read().strip()
+            try:
+                os.kill(int(owner), 0)
+                return False  # its owner is alive
+            except (ValueError, ProcessLookupError):
+                os.remove(path)
+                continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return True
+    return False
+
+
+def append_row(path: str, row: dict[str, Any]) -> None:
+    """Append one evaluation to ``path + ".partial"``, with a header if the file is new.
+
+    :param path: The run file.
+    :param row: The evaluation: the keys of :data:`RUN_FIELDS`, and ``success_rate`` on goal-based envs.
+    """
+    with open(path + ".partial", "a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=GOAL_RUN_FIELDS if "success_rate" in row else RUN_FIELDS)
+        if f.tell() == 0:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def finish(paths: list[str], claim_path: str, timing: dict[str, float]) -> None:
+    """Complete one training run: write its timing next to its first file, drop ``.partial`` and release the claim.
+
+    :param paths: The run files of one training run (one per evaluated row, its own first).
+    :param claim_path: Its claim file.
+    :param timing: ms per action and matmul share.
+    """
+    with open(paths[0][: -len(".csv")] + ".json", "w") as f:
+        json.dump(timing, f)
+    for path in paths:
+        os.replace(path + ".partial", path)
+    os.remove(claim_path)
+
+
+def read_runs(out_dir: str, include_partial: bool = False) -> Runs:
+    """The evaluations of every run in ``out_dir``, keyed by (row name, seed).
+
+    :param out_dir: The benchmark folder.
+    :param include_partial: Also read runs still in progress (``.csv.partial``), e.g. to report a
+        benchmark that could not finish; a finished run is preferred over a partial one.
+    """
+    runs: Runs = {}
+    runs_dir = os.path.join(out_dir, "runs")
+    names = sorted(os.listdir(runs_dir)) if os.path.isdir(runs_dir) else []
+    for name in names:
+        partial = include_partial and name.endswith(".csv.partial") and name[: -len(".partial")] not in names
+        if not (name.endswith(".csv") or partial):
+            continue
+        with open(os.path.join(runs_dir, name)) as f:
+            rows = list(csv.DictReader(f))
+        if rows:
+            runs[(rows[0]["algo"], int(rows[0]["seed"]))] = [{k: float(v) for k, v in r.items() if k != "algo"} for r in rows]
+    return runs
+
