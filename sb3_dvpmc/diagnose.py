@@ -9,7 +9,7 @@ Loads a trained agent from the RL Zoo's log folder (the layout of ``python -m sb
 runs one real episode with it (deterministic actions) and, from every state of that trajectory,
 rolls the learned predictive model open loop through the actions that were really taken, for
 ``--horizon`` steps: :math:`\\hat s_{t,0} = s_t`, :math:`\\hat s_{t,k} = \\hat f(\\hat s_{t,k-1}, u_{t+k-1})`,
-the imagination the planner scores (seed 000, Algorithm 1 line 11). The PNG shows, per state
+the imagination the planner scores (one :class:`~sb3_dvpmc.common.rollout.ImaginedRollout`). The PNG shows, per state
 dimension, the real trajectory with the open-loop predictions started every ``--stride`` steps,
 and the prediction error against the number of steps predicted ahead: the RMSE over all start
 states of :math:`\\hat s_{t,k} - s_{t+k}`, in units of that dimension's standard deviation along
@@ -26,41 +26,42 @@ import torch as th
 
 def predictive_model(model: Any) -> Any:
     """
-    The learned one-step predictive model of a trained agent.
+    The policy of a trained agent that holds a learned dynamics model and its model frame.
 
-    :param model: A trained algorithm whose policy holds a
-        :class:`~sb3_dvpmc.common.models.PredictiveModel` or a
-        :class:`~sb3_dvpmc.common.ensemble.ProbabilisticEnsemble` (DVPMC); an ensemble is diagnosed
-        through its deterministic prediction, the mean over its members of their predicted means.
+    :param model: A trained algorithm whose policy has a :class:`~sb3_dvpmc.common.models.DynamicsModel`
+        as ``dynamics`` and a :class:`~sb3_dvpmc.common.frame.ModelFrame` as ``frame`` (DVPMC, MPCMFRL);
+        an ensemble is diagnosed through its deterministic prediction, the mean over its members of
+        their predicted means.
     :raises ValueError: If the agent has none.
     """
-    from sb3_dvpmc.common.ensemble import ProbabilisticEnsemble
-    from sb3_dvpmc.common.models import PredictiveModel
+    from sb3_dvpmc.common.frame import ModelFrame
+    from sb3_dvpmc.common.models import DynamicsModel
 
-    dynamics = getattr(getattr(model, "policy", None), "dynamics", None)
-    if not isinstance(dynamics, (PredictiveModel, ProbabilisticEnsemble)):
+    policy = getattr(model, "policy", None)
+    has_model = isinstance(getattr(policy, "dynamics", None), DynamicsModel)
+    if not has_model or not isinstance(getattr(policy, "frame", None), ModelFrame):
         raise ValueError(
-            f"{type(model).__name__} has no learned predictive model to diagnose; supported: agents whose "
-            "policy has a PredictiveModel or a ProbabilisticEnsemble as `dynamics` (DVPMC)."
+            f"{type(model).__name__} has no learned dynamics model to diagnose; supported: agents whose policy has a "
+            "DynamicsModel as `dynamics` and a ModelFrame as `frame` (DVPMC, MPCMFRL)."
         )
-    return dynamics
+    return policy
 
 
-def rollout(model: Any, env: Any, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+def real_episode(model: Any, env: Any, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
     """
-    One real episode of the agent, cut at ``n_steps``, as the policy sees it (after any VecNormalize).
+    One real episode of the agent, cut at ``n_steps``, in the frame of its models.
 
     :param model: The trained agent.
     :param env: A VecEnv with one env.
     :param n_steps: Maximum number of steps.
-    :return: States ``(T + 1, obs_dim)`` and actions scaled to ``[-1, 1]`` ``(T, action_dim)``.
+    :return: States ``(T + 1, obs_dim)`` in the model frame and actions scaled to ``[-1, 1]`` ``(T, action_dim)``.
     """
     obs = env.reset()
     states, actions = [obs[0].copy()], []
-    episode_start = np.ones((1,), dtype=bool)
+    state, episode_start = None, np.ones((1,), dtype=bool)
     for _ in range(n_steps):
-        action, _ = model.predict(obs, episode_start=episode_start, deterministic=True)
-        # The predictive model takes actions scaled to [-1, 1], as stored in SB3's replay buffer.
+        action, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=True)
+        # The models take actions scaled to [-1, 1], as stored in SB3's replay buffer.
         actions.append(model.policy.scale_action(action)[0].copy())
         obs, _, dones, infos = env.step(action)
         episode_start = dones
@@ -68,34 +69,43 @@ def rollout(model: Any, env: Any, n_steps: int) -> tuple[np.ndarray, np.ndarray]
             states.append(np.asarray(infos[0]["terminal_observation"]).copy())
             break
         states.append(obs[0].copy())
-    return np.asarray(states, dtype=np.float32), np.asarray(actions, dtype=np.float32)
+    # The env returns observations as the policy sees them (after any VecNormalize).
+    model_states = model.policy.frame.to_model_obs(np.asarray(states, dtype=np.float32))
+    return np.asarray(model_states, dtype=np.float32), np.asarray(actions, dtype=np.float32)
 
 
-def open_loop_predictions(dynamics: Any, states: np.ndarray, actions: np.ndarray, horizon: int) -> np.ndarray:
+def open_loop_predictions(policy: Any, states: np.ndarray, actions: np.ndarray, horizon: int) -> np.ndarray:
     """
-    Open-loop predictions of the model from every start state that has ``horizon`` real steps after it.
+    Open-loop predictions of the model from every start state that has ``horizon`` real steps after
+    it: the imagined rollout of the real actions, through the model's deterministic prediction.
 
-    :param dynamics: The predictive model ``(obs, scaled_action) -> next_obs``.
-    :param states: Real states ``(T + 1, obs_dim)``.
+    :param policy: The agent's policy (see :func:`predictive_model`).
+    :param states: Real states ``(T + 1, obs_dim)`` in the model frame.
     :param actions: Real scaled actions ``(T, action_dim)``.
     :param horizon: Steps predicted ahead, at least 1.
     :return: ``(T - horizon + 1, horizon, obs_dim)``: entry ``[t, k - 1]`` predicts ``states[t + k]``.
     """
+    from sb3_dvpmc.common.rollout import ImaginedRollout
+
     n_starts = len(actions) - horizon + 1
     if horizon < 1 or n_starts < 1:
         raise ValueError(
             f"The trajectory has {len(actions)} steps, too short for horizon={horizon}: "
             "the horizon must be between 1 and the trajectory length (the episode ended early; lower --horizon)."
         )
-    device = next(dynamics.parameters()).device
+    device = policy.frame.action_low.device
     starts = np.arange(n_starts)
-    predictions = []
+    windows = np.stack([actions[starts + k] for k in range(horizon)], axis=1)  # (n_starts, horizon, action_dim)
     with th.no_grad():
-        state = th.as_tensor(states[starts], device=device)
-        for k in range(horizon):
-            state = dynamics(state, th.as_tensor(actions[starts + k], device=device))
-            predictions.append(state.cpu().numpy())
-    return np.stack(predictions, axis=1)
+        imagined = ImaginedRollout(policy.dynamics, None, None, None, "reward_value", 1.0)(
+            th.as_tensor(states[starts], device=device),
+            actions=th.as_tensor(windows, device=device).unsqueeze(1),
+            score=False,
+            particles=False,
+            keep_states=True,
+        )
+    assert imagined.states is not None
+    return imagined.states[:, 0, 1:].cpu().numpy()
 
 
 def horizon_errors(states: np.ndarray, predictions: np.ndarray) -> np.ndarray:
@@ -192,7 +202,7 @@ def diagnose(
     """
     Load a trained agent from a Zoo log folder, run one real episode and write the diagnostic PNG.
 
-    :param algo: Zoo name of the algorithm (``dvpmc``).
+    :param algo: Zoo name of the algorithm (``dvpmc``, ``mpcmfrl``).
     :param env_id: Gymnasium id of the env.
     :param folder: The Zoo log folder (``-f`` of the train command).
     :param horizon: Steps the model predicts open loop.
@@ -240,12 +250,12 @@ def diagnose(
     custom_objects = {"learning_rate": 0.0, "lr_schedule": lambda _: 0.0}
     # A one-transition replay buffer: the diagnostic needs the models, not the data.
     model = ALGOS[algo].load(model_path, env=env, custom_objects=custom_objects, device=device, buffer_size=1)
-    dynamics = predictive_model(model)
-    model.policy.set_training_mode(False)
+    policy = predictive_model(model)
+    policy.set_training_mode(False)
 
-    states, actions = rollout(model, env, n_steps)
+    states, actions = real_episode(model, env, n_steps)
     env.close()
-    predictions = open_loop_predictions(dynamics, states, actions, horizon)
+    predictions = open_loop_predictions(policy, states, actions, horizon)
     errors = horizon_errors(states, predictions)
     path = output or os.path.join(log_path, f"model_diagnostic_h{horizon}.png")
     title = f"{algo} on {env_id}: {horizon}-step open-loop predictions along {len(actions)} real steps ({model_path})"
@@ -256,7 +266,7 @@ def diagnose(
 def main() -> None:
     """Command line of the diagnostic (see the module docstring)."""
     parser = argparse.ArgumentParser(description="Plot a trained agent's open-loop model predictions against a real episode.")
-    parser.add_argument("--algo", required=True, help="Zoo name of the algorithm (dvpmc)")
+    parser.add_argument("--algo", required=True, help="Zoo name of the algorithm (dvpmc, mpcmfrl)")
     parser.add_argument("--env", required=True, help="environment ID")
     parser.add_argument("-f", "--folder", default="logs", help="Zoo log folder (as -f of the train command)")
     parser.add_argument("--horizon", type=int, default=10, help="steps the model predicts open loop")

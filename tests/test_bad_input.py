@@ -164,9 +164,15 @@ def test_save_refuses_inf_in_normaliser(tmp_path):
     assert not (tmp_path / "bad.zip").exists()
 
 
-@pytest.mark.parametrize("planner_kwargs", [{"temperature": 1.0}, {"horizon": 5}])
-def test_unknown_or_duplicated_planner_kwargs_are_named(planner_kwargs):
-    with pytest.raises(ValueError, match="planner_kwargs.*unknown keys"):
+@pytest.mark.parametrize(
+    "planner_kwargs, match",
+    [
+        ({"temperature": 1.0}, r"planner_kwargs.*unknown keys"),
+        ({"horizon": 5}, r"planner_kwargs.*\['horizon'\] are DVPMC parameters"),
+    ],
+)
+def test_unknown_or_duplicated_planner_kwargs_are_named(planner_kwargs, match):
+    with pytest.raises(ValueError, match=match):
         DVPMC("MlpPolicy", "Pendulum-v1", planner_kwargs=planner_kwargs)
 
 
@@ -198,12 +204,10 @@ def test_invalid_ensemble_settings_are_rejected_before_any_env_is_built(kwargs, 
             {"init_std": 0.5},
             r"unknown keys \['init_std'\]; 'mppi' accepts \['noise_std', 'smoothing', 'temperature'\]",
         ),
-        ("mppi", {"n_elites": 3}, r"unknown keys \['n_elites'\]; 'mppi' accepts"),
-        (
-            "icem",
-            {"temperature": 1.0, "population_size": 8},
-            r"unknown keys \['population_size', 'temperature'\]; 'icem' accepts",
-        ),
+        # DVPMC's own settings are set once, as DVPMC(n_elites=...), whatever the planner.
+        ("mppi", {"n_elites": 3}, r"\['n_elites'\] are DVPMC parameters"),
+        ("icem", {"temperature": 1.0, "population_size": 8}, r"\['population_size'\] are DVPMC parameters"),
+        ("icem", {"temperature": 1.0}, r"unknown keys \['temperature'\]; 'icem' accepts"),
     ],
 )
 def test_planner_kwargs_are_checked_against_the_chosen_planner(planner, planner_kwargs, match):
@@ -213,6 +217,6 @@ def test_planner_kwargs_are_checked_against_the_chosen_planner(planner, planner_
 
 def test_mppi_noise_std_per_action_dimension_must_fit_the_action_space():
     model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), planner="mppi", planner_kwargs={"noise_std": [0.1, 0.3]})
-    assert model.policy.planner.settings()["noise_std"] == [0.1, 0.3]
+    assert model.policy.planner.settings.noise_std == (0.1, 0.3)
     with pytest.raises(ValueError, match=r"noise_std=\[0\.1, 0\.2, 0\.3\].*action_dim=2"):
         DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), planner="mppi", planner_kwargs={"noise_std": [0.1, 0.2, 0.3]})

@@ -16,15 +16,12 @@ def test_compiled_planning_models_plan_like_the_eager_ones_and_save_cleanly(tmp_
     assert set(policy._compiled) >= {"dynamics", "value", "reward_model"}
     assert all(isinstance(fn, th.nn.Module) for fn in policy._compiled.values())
     obs = np.array([[0.2, -0.9, 0.4], [1.0, 0.0, -2.0]], dtype=np.float32)
-    state = policy.planner.get_state()
     compiled = model.predict(obs, deterministic=True)[0]
     policy.compile_models = False
-    policy.planner.set_state(state)
     eager = model.predict(obs, deterministic=True)[0]
     np.testing.assert_allclose(compiled, eager, atol=1e-5)
 
     policy.compile_models = True
-    policy.planner.set_state(state)
     model.save(tmp_path / "compiled.zip")
     loaded = DVPMC.load(tmp_path / "compiled.zip")
     assert loaded.policy.compile_models and loaded.policy._compiled == {}

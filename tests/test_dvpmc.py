@@ -83,7 +83,8 @@ def test_short_learn_logs_losses_and_predicts_in_bounds(env_id, tmp_path):
     space = env.action_space
     obs = sample_observations(env, 4)
     action, state = model.predict(obs[0], deterministic=True)
-    assert state is None
+    # The planner memory comes back as SB3's state: the plan of the next steps, for this one env.
+    assert isinstance(state, tuple) and state[0].shape == (1, model.horizon, 1)
     check_actions(action, space, space.shape)
     actions, _ = model.predict(obs, deterministic=False)
     check_actions(actions, space, (4, *space.shape))
@@ -185,17 +186,14 @@ def test_save_load_round_trip_gives_identical_predictions(trained_pendulum):
         if isinstance(a, th.Tensor):
             assert th.equal(a, b), name
     obs = sample_observations(gym.make("Pendulum-v1"), 5, seed=10)
-    model_state = model.policy.planner.get_state()
-    try:
-        for o in obs:  # same call order on both: the warm start evolves the same way
-            a1, _ = model.predict(o, deterministic=True)
-            a2, _ = loaded.predict(o, deterministic=True)
-            np.testing.assert_allclose(a1, a2, atol=1e-6)
-        a1, _ = model.predict(obs, deterministic=True)
-        a2, _ = loaded.predict(obs, deterministic=True)
+    state1 = state2 = None
+    for o in obs:  # the warm start, passed along as SB3's state, evolves the same way on both
+        a1, state1 = model.predict(o, state=state1, deterministic=True)
+        a2, state2 = loaded.predict(o, state=state2, deterministic=True)
         np.testing.assert_allclose(a1, a2, atol=1e-6)
-    finally:
-        model.policy.planner.set_state(model_state)
+    a1, _ = model.predict(obs, deterministic=True)
+    a2, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_allclose(a1, a2, atol=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -212,7 +210,7 @@ def test_other_planners_learn_predict_and_save(planner, planner_kwargs, tmp_path
         **tiny_kwargs(learning_starts=100, model_train_freq=100),
     )
     assert type(model.policy.planner).__name__ == {"mppi": "MPPIPlanner", "icem": "ICEMPlanner"}[planner]
-    settings = model.policy.planner.settings()
+    settings = model.policy.planner.settings.as_dict()
     assert settings["population_size"] == 32 and settings["horizon"] == 3 and settings["n_iterations"] == 2
     assert all(settings[key] == value for key, value in planner_kwargs.items())
     assert ("n_elites" in settings) == (planner == "icem")  # MPPI has no elites
@@ -226,16 +224,15 @@ def test_other_planners_learn_predict_and_save(planner, planner_kwargs, tmp_path
     model.save(tmp_path / "model.zip")
     loaded = DVPMC.load(tmp_path / "model.zip")
     assert loaded.planner == planner and loaded.planner_kwargs == planner_kwargs
-    assert loaded.policy.planner.settings() == model.policy.planner.settings()
-    state, loaded_state = model.policy.planner.get_state(), loaded.policy.planner.get_state()
-    assert state.keys() == loaded_state.keys()
-    if planner == "icem":
-        assert "elites/3" in state  # the kept elites are saved with the warm start
-    assert all(th.equal(state[key], loaded_state[key]) for key in state)
+    assert loaded.policy.planner.settings == model.policy.planner.settings
+    # The training envs' planner memory is saved with the model (iCEM's kept elites too).
+    assert model._planner_state is not None and len(model._planner_state) == (2 if planner == "icem" else 1)
+    assert all(np.array_equal(a, b) for a, b in zip(model._planner_state, loaded._planner_state, strict=True))
+    state = loaded_state = None
     for _ in range(2):  # the same deterministic actions, also as the warm start (and iCEM's elites) evolve
-        np.testing.assert_allclose(
-            loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0], atol=1e-6
-        )
+        action, state = model.predict(obs, state=state, deterministic=True)
+        loaded_action, loaded_state = loaded.predict(obs, state=loaded_state, deterministic=True)
+        np.testing.assert_allclose(loaded_action, action, atol=1e-6)
 
 
 def test_training_continues_after_load(trained_pendulum):
@@ -266,15 +263,16 @@ def test_deterministic_predict_is_repeatable_and_stochastic_is_not(trained_pendu
     _, folder = trained_pendulum
     model = DVPMC.load(folder / "model.zip")
     obs = sample_observations(gym.make("Pendulum-v1"), 3, seed=30)
-    model.policy.planner.reset()
-    a1, _ = model.predict(obs, deterministic=True)
-    model.policy.planner.reset()
+    a1, state = model.predict(obs, deterministic=True)
     a2, _ = model.predict(obs, deterministic=True)
     np.testing.assert_array_equal(a1, a2)
+    # With a memory passed back the call is just as repeatable, and the warm start changes the plan.
+    a3, _ = model.predict(obs, state=state, deterministic=True)
+    np.testing.assert_array_equal(a3, model.predict(obs, state=state, deterministic=True)[0])
+    assert not np.allclose(a3, a1)
     th.manual_seed(0)
     stochastic = []
     for _ in range(4):
-        model.policy.planner.reset()
         stochastic.append(model.predict(obs, deterministic=False)[0])
     assert any(not np.allclose(stochastic[0], s) for s in stochastic[1:])
 
@@ -342,30 +340,34 @@ def test_two_envs(tmp_path):
     assert model.replay_buffer.size() == 150  # transitions per env
     obs = venv.reset()
     assert obs.shape == (2, 3)
-    actions, _ = model.predict(obs, deterministic=True)
+    actions, state = model.predict(obs, deterministic=True)
     check_actions(actions, venv.action_space, (2, 1))
-    assert "2" in model.policy.planner.get_state()
-    # The batch of 2 does not overwrite the plan kept for single observations.
+    assert state[0].shape == (2, model.horizon, 1)  # one warm start per env
+    # The training envs keep their own memory, which predict() neither reads nor changes.
+    assert model._planner_state is not None and model._planner_state[0].shape == (2, model.horizon, 1)
+    before = [a.copy() for a in model._planner_state]
     model.predict(obs[0], deterministic=True)
-    assert set(model.policy.planner.get_state()) == {"1", "2"}
+    assert all(np.array_equal(a, b) for a, b in zip(before, model._planner_state, strict=True))
+    with pytest.raises(ValueError, match="memory is for 2 envs but 1 observations"):
+        model.predict(obs[:1], state=state)
 
 
 def test_dummy_vec_env_with_episode_start_resets_warm_start():
     model = DVPMC("MlpPolicy", DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 2), seed=0, **tiny_kwargs())
     obs = np.zeros((2, 3), np.float32)
     obs[:, 0] = 1.0
-    model.predict(obs, deterministic=True)
-    before = model.policy.planner.get_state()["2"]
+    _, state = model.predict(obs, deterministic=True)
+    before = th.as_tensor(state[0])
     captured = {}
     planner = model.policy.planner
     original = planner._optimize
 
-    def spy(obs, init_mean, score_fn, generator):
-        captured["init"] = init_mean.clone()
-        return original(obs, init_mean, score_fn, generator)
+    def spy(obs, memory, score_fn, generator, proposals):
+        captured["init"] = memory["plan"].clone()
+        return original(obs, memory, score_fn, generator, proposals)
 
     planner._optimize = spy
-    model.predict(obs, episode_start=np.array([True, False]), deterministic=True)
+    model.predict(obs, state=state, episode_start=np.array([True, False]), deterministic=True)
     assert th.equal(captured["init"][0], th.zeros_like(before[0]))
     assert th.equal(captured["init"][1], before[1])
 
@@ -379,9 +381,9 @@ def test_warm_start_dropped_when_an_episode_ends_during_learning():
     original = planner._optimize
     init_means = []
 
-    def spy(obs, init_mean, score_fn, generator):
-        init_means.append(init_mean.clone())
-        return original(obs, init_mean, score_fn, generator)
+    def spy(obs, memory, score_fn, generator, proposals):
+        init_means.append(memory["plan"].clone())
+        return original(obs, memory, score_fn, generator, proposals)
 
     planner._optimize = spy
     model.learn(2 * 22)
@@ -444,14 +446,10 @@ def test_ensemble_dvpmc_learns_predicts_and_round_trips(tmp_path):
     assert loaded.dynamics_model == "ensemble"
     assert loaded.policy.ensemble_kwargs == ensemble_kwargs
     assert loaded.policy.dynamics.n_members == 3
-    model_state = model.policy.planner.get_state()
-    try:
-        for o in obs:
-            a1, _ = model.predict(o, deterministic=True)
-            a2, _ = loaded.predict(o, deterministic=True)
-            np.testing.assert_allclose(a1, a2, atol=1e-6)
-    finally:
-        model.policy.planner.set_state(model_state)
+    for o in obs:
+        a1, _ = model.predict(o, deterministic=True)
+        a2, _ = loaded.predict(o, deterministic=True)
+        np.testing.assert_allclose(a1, a2, atol=1e-6)
     # The diagnostic's open-loop predictions run through the ensemble's mean prediction.
     from sb3_dvpmc.diagnose import open_loop_predictions, predictive_model
 

@@ -119,7 +119,7 @@ def test_predictive_model_forward_adds_unnormalised_delta():
     model.delta_normalizer.var.fill_(9.0)
     obs, act = th.randn(5, 3), th.rand(5, 1) * 2 - 1
     with th.no_grad():
-        expected = obs + 3.0 * model.forward_normalized(obs, act) + 2.0
+        expected = obs + 3.0 * model.predict_normalized(obs, act) + 2.0
         th.testing.assert_close(model(obs, act), expected, atol=1e-4, rtol=1e-4)
         # The loss is zero exactly for the predicted next observation.
         assert model.loss(obs, act, model(obs, act)).item() < 1e-8

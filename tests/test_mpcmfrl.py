@@ -193,7 +193,7 @@ def test_plan_scores_by_eq6_and_selects_by_eq7(horizon, terminal_value):
     n_envs = len(obs)
     actions = {}
     for selection in ("soft_greedy", "greedy"):
-        model.selection = selection
+        model.set_acting(selection=selection)
         known.calls.clear()
         actions[selection], _ = model.predict(obs, deterministic=True)
         assert len(known.calls) == horizon  # one batched model call per horizon step
@@ -209,7 +209,7 @@ def test_plan_scores_by_eq6_and_selects_by_eq7(horizon, terminal_value):
             returns += gamma**step * known.reward(s, a, s_next)
         if terminal_value:
             with th.no_grad():
-                last = policy.to_policy_obs(known.calls[-1][2])
+                last = policy.frame.to_policy_obs(known.calls[-1][2])
                 returns += gamma**horizon * policy.base_policy.predict_values(last).reshape(-1)
         scores = returns.reshape(n_envs, n_samples).numpy()
         first_actions = known.calls[0][1].reshape(n_envs, n_samples, -1).numpy()
@@ -246,7 +246,7 @@ def test_lookahead_with_the_true_lq_model_beats_the_base_policy():
         return mean
 
     lookahead_return = evaluate()
-    model.lookahead = False
+    model.set_acting(lookahead=False)
     base_return = evaluate()
     # The untrained policy barely acts (cost ~160 per episode); planning with the true model and
     # policy-guided samples should at least halve the cost (it reaches ~10).
@@ -286,9 +286,9 @@ def test_planner_lookahead_with_the_true_lq_model_beats_the_base_policy(sampler,
         return mean
 
     planner_return = evaluate()
-    model.sampler, model.planner_kwargs = "uniform", {}
+    model.set_acting(sampler="uniform", planner_kwargs={})
     uniform_return = evaluate()
-    model.lookahead = False
+    model.set_acting(lookahead=False)
     base_return = evaluate()
     assert base_return < 0 and planner_return < 0
     # As the policy-guided lookahead (see above): at least half the cost of the untrained policy,
@@ -378,24 +378,24 @@ def test_planner_sampler_settings_are_saved_and_can_change_on_a_trained_model(tr
     model = trained_lq
     obs = np.array([[0.5, -0.5], [0.1, 0.2]], dtype=np.float32)
     try:
-        model.sampler, model.planner_kwargs = "icem", {"n_iterations": 2, "noise_beta": 1.0}
+        model.set_acting(sampler="icem", planner_kwargs={"n_iterations": 2, "noise_beta": 1.0})
         actions, _ = model.predict(obs, deterministic=True)
         check_actions(actions, model.action_space, (2, 1))
-        planner = model.policy.make_lookahead_planner()
-        assert planner.settings()["n_iterations"] == 2 and planner.settings()["noise_beta"] == 1.0
-        assert planner.settings()["population_size"] == 16 and planner.settings()["n_elites"] == 4
+        settings = model.policy.settings.planner()
+        assert settings is not None and settings.n_iterations == 2 and settings.noise_beta == 1.0
+        assert settings.population_size == 16 and settings.n_elites == 4
         model.save(tmp_path / "model.zip")
         loaded = MPCMFRL.load(tmp_path / "model.zip")
         assert loaded.sampler == "icem" and loaded.planner_kwargs == {"n_iterations": 2, "noise_beta": 1.0}
         np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], actions, atol=1e-6)
-        # Changed settings are checked at the next predict().
-        model.planner_kwargs = {"temperature": 1.0}
+        # Changed settings are checked when they are set, and a refused change changes nothing.
         with pytest.raises(ValueError, match=r"planner_kwargs=.*unknown keys \['temperature'\]"):
-            model.predict(obs, deterministic=True)
-        model.sampler = "mppi"
+            model.set_acting(planner_kwargs={"temperature": 1.0})
+        assert model.planner_kwargs == {"n_iterations": 2, "noise_beta": 1.0}
+        model.set_acting(sampler="mppi", planner_kwargs={"temperature": 1.0})
         check_actions(model.predict(obs, deterministic=True)[0], model.action_space, (2, 1))
     finally:
-        model.sampler, model.planner_kwargs = "policy", {}
+        model.set_acting(sampler="policy", planner_kwargs={})
     check_actions(model.predict(obs, deterministic=True)[0], model.action_space, (2, 1))
 
 
@@ -511,11 +511,11 @@ def test_two_envs_with_vec_normalize_store_raw_transitions():
     actions, _ = model.predict(policy_obs, deterministic=True)  # syncs the statistics
     check_actions(actions, venv.action_space, (2, 1))
     policy = model.policy
-    assert bool(policy.obs_normalized)
+    assert bool(policy.frame.obs_normalized)
     x = th.as_tensor(raw_obs)
-    np.testing.assert_allclose(policy.to_policy_obs(x).numpy(), venv.normalize_obs(raw_obs), atol=1e-4)
-    np.testing.assert_allclose(policy.to_raw_obs(policy.to_policy_obs(x)).numpy(), raw_obs, atol=1e-4)
-    np.testing.assert_allclose(policy.reward_scale.item(), 1.0 / np.sqrt(venv.ret_rms.var + venv.epsilon), rtol=1e-5)
+    np.testing.assert_allclose(policy.frame.to_policy_obs(x).numpy(), venv.normalize_obs(raw_obs), atol=1e-4)
+    np.testing.assert_allclose(policy.frame.to_model_obs(policy.frame.to_policy_obs(x)).numpy(), raw_obs, atol=1e-4)
+    np.testing.assert_allclose(policy.frame.reward_scale.item(), 1.0 / np.sqrt(venv.ret_rms.var + venv.epsilon), rtol=1e-5)
 
 
 def test_two_envs_store_true_next_observations_rewards_and_actions():
@@ -628,7 +628,8 @@ def test_model_fitting_lowers_the_dynamics_loss():
 
     def held_out_error() -> float:
         with th.no_grad():
-            predicted = model.policy.predict_next(th.as_tensor(held_out["obs"]), th.as_tensor(held_out["actions"]))
+            scaled = model.policy.frame.scale_action(th.as_tensor(held_out["actions"]))
+            predicted = model.policy.dynamics(th.as_tensor(held_out["obs"]), scaled)
         return float(((predicted.numpy() - held_out["next_obs"]) ** 2).mean())
 
     untrained = held_out_error()
@@ -681,7 +682,7 @@ def test_exploration_data_come_from_the_policy_and_evaluation_uses_the_lookahead
     assert calls["plan"] == 2 * 8
 
     # lookahead=False routes predict() to the plain base policy.
-    model.lookahead = False
+    model.set_acting(lookahead=False)
     calls["plan"] = 0
     obs = sample_observations(LQEnv(), 3)
     for o in (obs, obs[0]):
@@ -689,7 +690,7 @@ def test_exploration_data_come_from_the_policy_and_evaluation_uses_the_lookahead
         np.testing.assert_array_equal(model.predict(o, deterministic=True)[0], expected)
     evaluate_policy(model, Monitor(LQEnv(episode_length=8)), n_eval_episodes=1, deterministic=True)
     assert calls["plan"] == 0
-    model.lookahead = True
+    model.set_acting(lookahead=True)
     assert not np.allclose(model.predict(obs, deterministic=True)[0], model.base.predict(obs, deterministic=True)[0])
     assert calls["plan"] == 1
 
@@ -757,8 +758,7 @@ def test_terminal_value_and_horizon(horizon):
         values = policy.base_policy.predict_values(th.as_tensor(obs)).reshape(-1).numpy()
     assert len(np.unique(values)) == 3
     for terminal_value in (True, False):
-        model.terminal_value = terminal_value
-        model._sync_policy()
+        model.set_acting(terminal_value=terminal_value)
         dynamics.actions.clear()
         with th.no_grad():
             first_actions, scores = policy.score(th.as_tensor(obs), th.Generator().manual_seed(0))
@@ -870,24 +870,22 @@ def trained_lq(tmp_path_factory) -> MPCMFRL:
     return model
 
 
-def test_changed_acting_settings_are_checked_at_predict(trained_lq):
+def test_changed_acting_settings_are_checked_when_set(trained_lq):
     model = trained_lq
     obs = np.array([0.5, -0.5], dtype=np.float32)
-    try:
-        model.n_elites = model.n_samples + 1
-        with pytest.raises(ValueError, match=r"n_elites=17.*n_samples=16"):
-            model.predict(obs, deterministic=True)
-        model.n_elites = 4
-        model.horizon = 0
-        with pytest.raises(ValueError, match=r"horizon=0"):
-            model.predict(obs, deterministic=True)
-        model.horizon = 2
-        model.selection = "argmax"
-        with pytest.raises(ValueError, match=r"selection='argmax'"):
-            model.predict(obs)
-    finally:
-        model.n_elites, model.horizon, model.selection = 4, 2, "soft_greedy"
-    check_actions(model.predict(obs, deterministic=True)[0], model.action_space, (1,))
+    before = model.predict(obs, deterministic=True)[0]
+    with pytest.raises(ValueError, match=r"n_elites=17.*n_samples=16"):
+        model.set_acting(n_elites=model.n_samples + 1)
+    with pytest.raises(ValueError, match=r"horizon=0"):
+        model.set_acting(horizon=0)
+    with pytest.raises(ValueError, match=r"selection='argmax'"):
+        model.set_acting(selection="argmax")
+    with pytest.raises(ValueError, match=r"Unknown acting settings \['n_iterations'\]"):
+        model.set_acting(n_iterations=3)
+    with pytest.raises(AttributeError, match=r"set_acting\(horizon=7\)"):
+        model.horizon = 7
+    assert (model.n_elites, model.horizon, model.selection) == (4, 2, "soft_greedy")
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], before)
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
@@ -896,13 +894,13 @@ def test_predict_rejects_non_finite_observations(trained_lq, bad, lookahead):
     model = trained_lq
     obs = np.array([0.5, bad], dtype=np.float32)
     try:
-        model.lookahead = lookahead
+        model.set_acting(lookahead=lookahead)
         with pytest.raises(ValueError, match="non-finite observation"):
             model.predict(obs, deterministic=True)
         with pytest.raises(ValueError, match="non-finite observation"):
             model.predict(np.stack([np.zeros(2, np.float32), obs]))
     finally:
-        model.lookahead = True
+        model.set_acting(lookahead=True)
 
 
 @pytest.mark.parametrize("step", [5, 70])  # during the first rollout and during the second

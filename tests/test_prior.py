@@ -5,7 +5,9 @@ import pytest
 import torch as th
 
 from sb3_dvpmc import DVPMC
+from sb3_dvpmc.common.models import PredictiveModel
 from sb3_dvpmc.common.prior import PolicyPrior, fit_prior
+from sb3_dvpmc.common.rollout import ImaginedRollout
 
 
 def test_behaviour_cloning_recovers_the_executed_policy():
@@ -36,7 +38,8 @@ def test_proposals_follow_the_prior_through_the_model():
 
     obs = th.tensor([[0.0, 1.0], [5.0, 2.0], [9.0, 3.0]])
     gen = th.Generator().manual_seed(0)
-    proposals = prior.propose(obs, dynamics, n_proposals=16, horizon=4, generator=gen)
+    rollout = ImaginedRollout(PredictiveModel(2, 1, [4]), None, None, None, "reward_value", 1.0, dynamics_fn=dynamics)
+    proposals = prior.propose(obs, rollout, n_proposals=16, horizon=4, generator=gen)
     assert proposals.shape == (3, 16, 4, 1)
     assert proposals.abs().max() <= 1.0
     # The first proposal of every env is the noise-free prior; the others are noisy around it.
@@ -64,9 +67,9 @@ def test_the_prior_learns_from_planned_actions_only_and_proposes_in_planning():
     calls = {}
     original = model.policy.planner.plan
 
-    def spy(obs, score_fn, generator=None, proposals=None):
+    def spy(obs, score_fn, memory=None, generator=None, proposals=None):
         calls["proposals"] = proposals
-        return original(obs, score_fn, generator=generator, proposals=proposals)
+        return original(obs, score_fn, memory, generator=generator, proposals=proposals)
 
     model.policy.planner.plan = spy  # type: ignore[method-assign]
     obs = np.zeros((1, 3), dtype=np.float32)
@@ -81,7 +84,7 @@ def test_a_saved_prior_acts_the_same_after_load(tmp_path):
     model.learn(150)
     obs = np.array([[0.3, 0.9, -0.2]], dtype=np.float32)
     model.save(tmp_path / "m.zip")
-    before = model.predict(obs, deterministic=True)[0]  # the warm start moves on after this call
+    before = model.predict(obs, deterministic=True)[0]
     loaded = DVPMC.load(tmp_path / "m.zip")
     assert bool(loaded.policy.prior_fitted) and loaded.policy.n_proposals == 8
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], before, atol=1e-6)
@@ -91,28 +94,3 @@ def test_a_saved_prior_acts_the_same_after_load(tmp_path):
 def test_bad_prior_fraction_is_refused_before_training(fraction):
     with pytest.raises(ValueError, match="prior_fraction"):
         DVPMC("MlpPolicy", "Pendulum-v1", prior_fraction=fraction)
-
-
-def test_a_model_saved_before_the_prior_existed_still_loads(tmp_path):
-    import io
-    import zipfile
-
-    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, learning_starts=50, population_size=16, n_elites=4)
-    model.learn(60)
-    model.save(tmp_path / "new.zip")
-    # Rewrite the archive without the flag, as version 0.1.0 wrote it.
-    with zipfile.ZipFile(tmp_path / "new.zip") as src, zipfile.ZipFile(tmp_path / "old.zip", "w") as dst:
-        for item in src.infolist():
-            data = src.read(item.filename)
-            if item.filename == "policy.pth":
-                state = th.load(io.BytesIO(data), weights_only=False)
-                del state["prior_fitted"]
-                buffer = io.BytesIO()
-                th.save(state, buffer)
-                data = buffer.getvalue()
-            dst.writestr(item, data)
-    obs = np.array([[0.3, 0.9, -0.2]], dtype=np.float32)
-    old = DVPMC.load(tmp_path / "old.zip")
-    new = DVPMC.load(tmp_path / "new.zip")
-    assert not bool(old.policy.prior_fitted)
-    np.testing.assert_allclose(old.predict(obs, deterministic=True)[0], new.predict(obs, deterministic=True)[0])

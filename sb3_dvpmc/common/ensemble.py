@@ -15,7 +15,6 @@ The members run in one batched matrix product per layer: the weights of a layer 
 """
 
 import math
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -23,15 +22,15 @@ import torch as th
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_dvpmc.common.normalization import Normalizer
+from sb3_dvpmc.common.models import DynamicsFn, DynamicsModel, PredictiveModel
 
 #: Propagation schemes of :meth:`ProbabilisticEnsemble.make_propagator`.
 PROPAGATIONS = ("ts1", "tsinf", "mean")
 
-#: Dynamics models of DVPMC (``dynamics_model=``).
+#: Dynamics models of the algorithms (``dynamics_model=``).
 DYNAMICS_MODELS = ("deterministic", "ensemble")
 
-#: Defaults of DVPMC's ``ensemble_kwargs``.
+#: Defaults of the algorithms' ``ensemble_kwargs``.
 ENSEMBLE_DEFAULTS: dict[str, Any] = {
     "n_members": 5,
     "n_particles": 20,
@@ -39,13 +38,10 @@ ENSEMBLE_DEFAULTS: dict[str, Any] = {
     "uncertainty_penalty": 0.0,
 }
 
-#: ``fn(obs, scaled_action) -> next_obs`` on raw observations, batch-first.
-DynamicsFn = Callable[[th.Tensor, th.Tensor], th.Tensor]
-
 
 def check_ensemble_settings(dynamics_model: str, ensemble_kwargs: dict[str, Any] | None) -> dict[str, Any]:
     """
-    Validate DVPMC's ``dynamics_model`` and ``ensemble_kwargs``.
+    Validate an algorithm's ``dynamics_model`` and ``ensemble_kwargs``.
 
     :param dynamics_model: ``"deterministic"`` or ``"ensemble"``.
     :param ensemble_kwargs: Settings of the ensemble (keys of :data:`ENSEMBLE_DEFAULTS`) or ``None``;
@@ -110,7 +106,7 @@ class EnsembleLinear(nn.Module):
         return th.baddbmm(self.bias, x, self.weight)
 
 
-class ProbabilisticEnsemble(nn.Module):
+class ProbabilisticEnsemble(DynamicsModel):
     """
     Probabilistic ensemble of one-step models of the normalised state difference (PETS, "PE").
 
@@ -122,9 +118,10 @@ class ProbabilisticEnsemble(nn.Module):
     :math:`[b_{min}, b_{max} + \\log(1 + e^{-(b_{max} - b_{min})})]`, a margin of 5e-5 for the initial bounds);
     :meth:`loss` adds ``bound_coef * (sum(b_max) - sum(b_min))`` so the bounds tighten around the variances seen.
 
-    Same interface as :class:`~sb3_dvpmc.common.models.PredictiveModel` where it makes sense:
-    ``forward(obs, action)`` is the deterministic prediction (the mean over the members of their
-    predicted means, in raw units), ``fixed_dim`` trailing entries are neither read nor changed.
+    It implements :class:`~sb3_dvpmc.common.models.DynamicsModel`: ``forward(obs, action)`` is the
+    deterministic prediction (the mean over the members of their predicted means, model frame),
+    minibatches are ``(n_members, batch)`` bootstrapped indices, and :meth:`propagator` moves the
+    ``n_particles`` particles of every imagined action sequence by ``propagation``.
 
     :param obs_dim: Size of the (flat) observation.
     :param action_dim: Size of the action (scaled to ``[-1, 1]``).
@@ -135,6 +132,9 @@ class ProbabilisticEnsemble(nn.Module):
     :param max_logvar_init: Initial upper bound of the log-variance (normalised units).
     :param min_logvar_init: Initial lower bound of the log-variance.
     :param bound_coef: Weight of the bound regulariser in :meth:`loss`.
+    :param n_particles: Particles imagined per action sequence, at least 1.
+    :param propagation: ``"tsinf"``, ``"ts1"`` or ``"mean"`` (see :meth:`make_propagator`).
+    :param uncertainty_penalty: Weight lambda >= 0 of the standard deviation of the particles' returns.
     """
 
     def __init__(
@@ -148,18 +148,19 @@ class ProbabilisticEnsemble(nn.Module):
         max_logvar_init: float = 0.5,
         min_logvar_init: float = -10.0,
         bound_coef: float = 0.01,
+        n_particles: int = 20,
+        propagation: str = "tsinf",
+        uncertainty_penalty: float = 0.0,
     ) -> None:
-        super().__init__()
+        super().__init__(obs_dim, action_dim, fixed_dim)
         if n_members < 1:
             raise ValueError(f"Invalid n_members={n_members!r}: it must be an integer >= 1")
-        self.obs_dim = obs_dim
-        self.action_dim = action_dim
-        self.fixed_dim = fixed_dim
         self.n_members = n_members
         self.bound_coef = bound_coef
-        self.moving_dim = obs_dim - fixed_dim
-        self.obs_normalizer = Normalizer((self.moving_dim,))
-        self.delta_normalizer = Normalizer((self.moving_dim,))
+        self.n_particles = n_particles
+        self.propagation = propagation
+        self.uncertainty_penalty = uncertainty_penalty
+        self._bootstrap: th.Tensor | None = None
         layers: list[nn.Module] = []
         last = self.moving_dim + action_dim
         for width in net_arch:
@@ -169,20 +170,6 @@ class ProbabilisticEnsemble(nn.Module):
         self.head = EnsembleLinear(n_members, last, 2 * self.moving_dim)
         self.max_logvar = nn.Parameter(th.full((self.moving_dim,), float(max_logvar_init)))
         self.min_logvar = nn.Parameter(th.full((self.moving_dim,), float(min_logvar_init)))
-
-    def _moving(self, obs: th.Tensor) -> th.Tensor:
-        return obs[..., : self.moving_dim]
-
-    def _with_fixed(self, moved: th.Tensor, obs: th.Tensor) -> th.Tensor:
-        if self.fixed_dim == 0:
-            return moved
-        return th.cat([moved, obs[..., self.moving_dim :]], dim=-1)
-
-    def set_normalizers(self, obs: np.ndarray, next_obs: np.ndarray) -> None:
-        """Input and target statistics from stored transitions ``(n, obs_dim)``."""
-        moving = self.moving_dim
-        self.obs_normalizer.set_from_data(obs[:, :moving])
-        self.delta_normalizer.set_from_data(next_obs[:, :moving] - obs[:, :moving])
 
     def member_forward(self, obs: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """
@@ -205,15 +192,12 @@ class ProbabilisticEnsemble(nn.Module):
         return self.member_forward(obs.unsqueeze(0).expand(shape), action.unsqueeze(0).expand(self.n_members, *action.shape))
 
     def forward(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
-        """Predicted next observation (raw scale): the mean over the members of their predicted means."""
+        """Predicted next observation (model frame): the mean over the members of their predicted means."""
         lead = obs.shape[:-1]
         flat_obs, flat_action = obs.reshape(-1, obs.shape[-1]), action.reshape(-1, action.shape[-1])
         mean, _ = self._all_members(flat_obs, flat_action)
         moved = self._moving(flat_obs) + self.delta_normalizer.unnormalize(mean.mean(dim=0))
         return self._with_fixed(moved, flat_obs).reshape(*lead, self.obs_dim)
-
-    def _target(self, obs: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-        return self.delta_normalizer.normalize(self._moving(next_obs) - self._moving(obs))
 
     def _member_inputs(self, *tensors: th.Tensor) -> list[th.Tensor]:
         # A batch (batch, dim) is shown to every member; (n_members, batch, dim) is already per member.
@@ -230,7 +214,7 @@ class ProbabilisticEnsemble(nn.Module):
         """
         obs, action, next_obs = self._member_inputs(obs, action, next_obs)
         mean, logvar = self.member_forward(obs, action)
-        target = self._target(obs, next_obs)
+        target = self.target(obs, next_obs)
         per_entry = 0.5 * (math.log(2.0 * math.pi) + logvar + (target - mean) ** 2 * th.exp(-logvar))
         return per_entry.mean(dim=(1, 2))
 
@@ -247,12 +231,46 @@ class ProbabilisticEnsemble(nn.Module):
     def mean_mse(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         """MSE of the ensemble mean against the normalised state differences, batch ``(batch, dim)``."""
         mean, _ = self._all_members(obs, action)
-        return th.mean((mean.mean(dim=0) - self._target(obs, next_obs)) ** 2)
+        return th.mean((mean.mean(dim=0) - self.target(obs, next_obs)) ** 2)
 
     def spread(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
         """Disagreement of the members: the variance over members of their means, averaged (normalised units)."""
         mean, _ = self._all_members(obs, action)
         return mean.var(dim=0, unbiased=False).mean()
+
+    def predict_normalized(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
+        mean, _ = self._all_members(obs, action)
+        return mean.mean(dim=0)
+
+    def can_fit(self, batch_size: int) -> bool:
+        return True
+
+    def begin_fit(self, train_idx: th.Tensor) -> None:
+        # One bootstrap resample of the training split per member (PETS Sec. 4), drawn anew at every fit.
+        self._bootstrap = train_idx[th.randint(len(train_idx), (self.n_members, len(train_idx)), device=train_idx.device)]
+
+    def minibatch(self, train_idx: th.Tensor, shared: th.Tensor) -> th.Tensor:
+        """Indices ``(n_members, batch)``: member ``m`` draws its minibatch from its own resample."""
+        if self._bootstrap is None:
+            self.begin_fit(train_idx)
+        assert self._bootstrap is not None
+        picks = th.randint(self._bootstrap.shape[1], (self.n_members, len(shared)), device=train_idx.device)
+        return th.gather(self._bootstrap, 1, picks)
+
+    def validation_logs(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> dict[str, float]:
+        """
+        ``model/dynamics_val_loss``: MSE of the ensemble mean (comparable with the deterministic
+        model's); ``model/dynamics_val_nll``: the members' mean NLL; ``model/ensemble_spread``: the
+        variance over members of their predicted means (standardised units), which shows they differ.
+        """
+        return {
+            "model/dynamics_val_loss": self.mean_mse(obs, action, next_obs).item(),
+            "model/dynamics_val_nll": self.nll(obs, action, next_obs).mean().item(),
+            "model/ensemble_spread": self.spread(obs, action).item(),
+        }
+
+    def propagator(self, batch_size: int, generator: th.Generator | None = None) -> DynamicsFn:
+        return self.make_propagator(batch_size, self.propagation, generator)
 
     def make_propagator(
         self,
@@ -336,3 +354,45 @@ class ProbabilisticEnsemble(nn.Module):
             return next_obs[:batch_size]
 
         return propagate
+
+
+def make_dynamics(
+    dynamics_model: str,
+    obs_dim: int,
+    action_dim: int,
+    net_arch: list[int],
+    activation_fn: type[nn.Module] = nn.ReLU,
+    batch_norm: bool = False,
+    fixed_dim: int = 0,
+    ensemble_kwargs: dict[str, Any] | None = None,
+) -> DynamicsModel:
+    """
+    The dynamics model ``dynamics_model`` of an algorithm: a :class:`~sb3_dvpmc.common.models.PredictiveModel`
+    (``"deterministic"``) or a :class:`ProbabilisticEnsemble` (``"ensemble"``, whose members use ``net_arch``).
+
+    :param dynamics_model: ``"deterministic"`` or ``"ensemble"``.
+    :param obs_dim: Size of the flat observation.
+    :param action_dim: Size of the action.
+    :param net_arch: Hidden layer widths.
+    :param activation_fn: Activation function.
+    :param batch_norm: Batch normalisation (deterministic model only).
+    :param fixed_dim: Trailing observation entries held fixed (goal-based tasks).
+    :param ensemble_kwargs: Settings of the ensemble (see :func:`check_ensemble_settings`).
+    :raises ValueError: Naming the bad setting.
+    """
+    settings = check_ensemble_settings(dynamics_model, ensemble_kwargs)
+    if dynamics_model == "deterministic":
+        return PredictiveModel(obs_dim, action_dim, net_arch, activation_fn, batch_norm, fixed_dim)
+    if batch_norm:
+        raise ValueError("batch_norm=True is not supported with dynamics_model='ensemble'; use batch_norm=False.")
+    return ProbabilisticEnsemble(
+        obs_dim,
+        action_dim,
+        net_arch,
+        activation_fn,
+        fixed_dim,
+        settings["n_members"],
+        n_particles=settings["n_particles"],
+        propagation=settings["propagation"],
+        uncertainty_penalty=settings["uncertainty_penalty"],
+    )

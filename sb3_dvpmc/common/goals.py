@@ -1,7 +1,9 @@
 """Goal-based (sparse-reward) tasks: SB3's ``HerReplayBuffer`` and gymnasium-robotics style envs.
 
-Seed 000, Algorithm 1 lines 23-29: when the flag g is set (sparse, goal-based reward), every stored
-transition is also relabelled with goals it actually achieved. SB3's ``HerReplayBuffer`` does the
+Antonyshyn & Givigi, "Deep Model-Based Reinforcement Learning for Predictive Control of Robotic
+Systems with Dense and Sparse Rewards" (J Intell Robot Syst 2024), Algorithm 1 lines 23-29: when the
+flag g is set (sparse, goal-based reward), every stored transition is also relabelled with goals it
+actually achieved. SB3's ``HerReplayBuffer`` does the
 relabelling (at sampling time, rewards from the env's ``compute_reward``); this module holds what the
 planner needs on top of it:
 
@@ -28,7 +30,7 @@ GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
 
 
 def is_goal_based(observation_space: spaces.Space, replay_buffer_class: Any) -> bool:
-    """The seed's flag g: Dict observations stored in a ``HerReplayBuffer`` (seed 000, Algorithm 1 line 1)."""
+    """The paper's flag g (Algorithm 1 line 1): Dict observations stored in a ``HerReplayBuffer``."""
     return (
         isinstance(observation_space, spaces.Dict)
         and isinstance(replay_buffer_class, type)

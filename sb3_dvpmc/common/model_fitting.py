@@ -4,10 +4,8 @@ from collections.abc import Callable
 
 import numpy as np
 import torch as th
-from torch import nn
 
-from sb3_dvpmc.common.ensemble import ProbabilisticEnsemble
-from sb3_dvpmc.common.models import PredictiveModel, RewardModel, TerminationModel
+from sb3_dvpmc.common.models import DynamicsModel, RewardModel, TerminationModel
 
 
 def validation_split(n_total: int, validation_fraction: float, max_validation: int = 10_000) -> tuple[np.ndarray, np.ndarray]:
@@ -23,28 +21,8 @@ def validation_split(n_total: int, validation_fraction: float, max_validation: i
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)[:max_validation]
 
 
-def bootstrap_indices(train_idx: th.Tensor, n_members: int) -> th.Tensor:
-    """
-    One bootstrap resample of the training indices per ensemble member (PETS Sec. 4): ``n_train``
-    indices drawn with replacement, with torch's global generator.
-
-    :param train_idx: Training indices ``(n_train,)``.
-    :param n_members: Number of members.
-    :return: ``(n_members, n_train)``: row ``m`` is the dataset of member ``m``.
-    """
-    n_train = len(train_idx)
-    return train_idx[th.randint(n_train, (n_members, n_train), device=train_idx.device)]
-
-
-def ensemble_minibatch(bootstrap: th.Tensor, batch_size: int) -> th.Tensor:
-    """Indices ``(n_members, batch_size)``: member ``m`` draws its minibatch from its own resample ``bootstrap[m]``."""
-    n_members, n_train = bootstrap.shape
-    picks = th.randint(n_train, (n_members, batch_size), device=bootstrap.device)
-    return th.gather(bootstrap, 1, picks)
-
-
 def fit_transition_models(
-    dynamics: PredictiveModel | ProbabilisticEnsemble,
+    dynamics: DynamicsModel,
     reward_model: RewardModel | None,
     optimizer: th.optim.Optimizer,
     data: dict[str, np.ndarray],
@@ -55,7 +33,8 @@ def fit_transition_models(
     on_skip: Callable[[], None] | None = None,
 ) -> dict[str, float]:
     """
-    Fit a dynamics model on state differences (seed 001, Eq. 1; seed 000, Algorithm 1 line 19) and
+    Fit a dynamics model on state differences (Hong, Pajarinen & Peters, "Model-based Lookahead
+    Reinforcement Learning", 2019, Eq. 1; Antonyshyn & Givigi 2024, Algorithm 1 line 19) and
     optionally a reward model and a termination classifier, with Adam minibatches drawn from ``data``.
 
     The normalisation statistics of the models are refreshed from the training part of the data
@@ -63,26 +42,23 @@ def fit_transition_models(
     :func:`validation_split` holds ``validation_fraction`` of the transitions out. The termination
     classifier is only fitted once the data hold a termination, with a class-balancing weight.
 
-    :param dynamics: The dynamics model: a deterministic :class:`~sb3_dvpmc.common.models.PredictiveModel`
-        (MSE) or a :class:`~sb3_dvpmc.common.ensemble.ProbabilisticEnsemble` (Gaussian NLL), whose
-        members each draw their minibatches ``(n_members, batch_size)`` from their own bootstrap
-        resample of the training split, drawn anew at every fit.
+    :param dynamics: The dynamics model (:class:`~sb3_dvpmc.common.models.DynamicsModel`), which
+        chooses its own minibatches (the ensemble's members draw theirs from their own bootstrap
+        resample of the training split) and its validation logs.
     :param reward_model: The reward model, or ``None``.
     :param optimizer: Optimiser over the parameters of all fitted models.
-    :param data: ``obs``, ``actions`` (scaled to [-1, 1]), ``next_obs``, ``rewards`` (and
-        ``terminated`` when a termination model is given) as flat arrays.
+    :param data: ``obs``, ``actions`` (scaled to [-1, 1]), ``next_obs``, ``rewards`` in the model
+        frame (:meth:`~sb3_dvpmc.common.frame.ModelFrame.dataset`), and
+        ``terminated`` when a termination model is given, as flat arrays.
     :param gradient_steps: Number of Adam steps.
     :param batch_size: Minibatch size.
     :param validation_fraction: Fraction of transitions held out, in [0, 1).
     :param termination_model: The termination classifier, or ``None``.
     :param on_skip: Called for every step skipped because its loss was not finite.
     :return: Mean training losses and validation losses, keyed ``model/<name>_loss`` and
-        ``model/<name>_val_loss``, and ``model/n_terminal`` (terminations in the training split).
-        For an ensemble, ``model/dynamics_loss`` is the NLL loss, ``model/dynamics_val_loss`` the
-        MSE of the ensemble mean (comparable with the deterministic model's),
-        ``model/dynamics_val_nll`` the mean NLL of the members, and ``model/ensemble_spread`` the
-        variance over members of their predicted means (normalised units, validation split, or
-        training split without one), which shows the members differ.
+        ``model/<name>_val_loss`` (the dynamics model's from its
+        :meth:`~sb3_dvpmc.common.models.DynamicsModel.validation_logs`), and ``model/n_terminal``
+        (terminations in the training split).
     """
     n_total = len(data["obs"])
     if n_total == 0:
@@ -112,10 +88,8 @@ def fit_transition_models(
 
     t_obs, t_act, t_next, t_rew, t_term = map(tensor, (obs, actions, next_obs, rewards, terminated))
 
-    def losses(idx: th.Tensor, dynamics_idx: th.Tensor | None = None) -> dict[str, th.Tensor]:
-        # The ensemble trains on its own (n_members, batch) bootstrapped indices, the others on idx.
-        d_idx = idx if dynamics_idx is None else dynamics_idx
-        out = {"dynamics": dynamics.loss(t_obs[d_idx], t_act[d_idx], t_next[d_idx])}
+    def losses(idx: th.Tensor, dynamics_idx: th.Tensor) -> dict[str, th.Tensor]:
+        out = {"dynamics": dynamics.loss(t_obs[dynamics_idx], t_act[dynamics_idx], t_next[dynamics_idx])}
         if reward_model is not None:
             out["reward"] = reward_model.loss(t_obs[idx], t_act[idx], t_next[idx], t_rew[idx])
         if termination_model is not None:
@@ -126,15 +100,14 @@ def fit_transition_models(
     for model in models:
         model.train()
     train_idx_t = th.as_tensor(train_idx, device=device)
-    bootstrap = bootstrap_indices(train_idx_t, dynamics.n_members) if isinstance(dynamics, ProbabilisticEnsemble) else None
+    dynamics.begin_fit(train_idx_t)
     batch = min(batch_size, len(train_idx))
-    # Batch normalisation cannot train on a single sample.
-    can_train = batch >= 2 or not any(isinstance(m, nn.BatchNorm1d) for m in dynamics.modules())
+    n_planned = gradient_steps if dynamics.can_fit(batch) else 0
     sums: dict[str, float] = {}
     n_steps = 0
-    for _ in range(gradient_steps if can_train else 0):
+    for _ in range(n_planned):
         idx = train_idx_t[th.randint(len(train_idx), (batch,), device=device)]
-        parts = losses(idx, None if bootstrap is None else ensemble_minibatch(bootstrap, batch))
+        parts = losses(idx, dynamics.minibatch(train_idx_t, idx))
         loss = sum(parts.values(), th.zeros((), device=device))
         if not th.isfinite(loss):
             if on_skip is not None:
@@ -150,18 +123,16 @@ def fit_transition_models(
         model.eval()
 
     logs = {f"model/{key}_loss": total / max(n_steps, 1) for key, total in sums.items()}
-    logs["model/n_skipped_steps"] = float((gradient_steps if can_train else 0) - n_steps)
+    logs["model/n_skipped_steps"] = float(n_planned - n_steps)
     logs["model/n_terminal"] = n_terminal
-    if len(val_idx) > 0:
-        with th.no_grad():
-            val_t = th.as_tensor(val_idx, device=device)
-            for key, val_loss in losses(val_t).items():
+    # Held-out transitions, or the training split without them (the logs still show the fit).
+    val_t = th.as_tensor(val_idx if len(val_idx) > 0 else train_idx[:10_000], device=device)
+    with th.no_grad():
+        if len(val_idx) > 0:
+            for key, val_loss in losses(val_t, val_t).items():
                 logs[f"model/{key}_val_loss"] = val_loss.item()
-            if isinstance(dynamics, ProbabilisticEnsemble):
-                logs["model/dynamics_val_nll"] = dynamics.nll(t_obs[val_t], t_act[val_t], t_next[val_t]).mean().item()
-                logs["model/dynamics_val_loss"] = dynamics.mean_mse(t_obs[val_t], t_act[val_t], t_next[val_t]).item()
-    if isinstance(dynamics, ProbabilisticEnsemble):
-        with th.no_grad():
-            spread_idx = th.as_tensor(val_idx if len(val_idx) > 0 else train_idx[:10_000], device=device)
-            logs["model/ensemble_spread"] = dynamics.spread(t_obs[spread_idx], t_act[spread_idx]).item()
+        dynamics_logs = dynamics.validation_logs(t_obs[val_t], t_act[val_t], t_next[val_t])
+        if len(val_idx) == 0:
+            dynamics_logs = {key: value for key, value in dynamics_logs.items() if "val_" not in key}
+        logs.update(dynamics_logs)
     return logs

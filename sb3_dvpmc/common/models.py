@@ -1,5 +1,8 @@
 """Learned models shared by the model-based algorithms: dynamics, reward, termination and value."""
 
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+
 import numpy as np
 import torch as th
 from torch import nn
@@ -21,7 +24,7 @@ def build_mlp(
     :param output_dim: Size of the output (a linear layer, no activation).
     :param net_arch: Width of each hidden layer.
     :param activation_fn: Activation after each hidden layer.
-    :param batch_norm: Insert ``BatchNorm1d`` before each activation (the seed's architecture).
+    :param batch_norm: Insert ``BatchNorm1d`` before each activation (the architecture of Antonyshyn & Givigi 2024).
     """
     layers: list[nn.Module] = []
     last = input_dim
@@ -35,14 +38,107 @@ def build_mlp(
     return nn.Sequential(*layers)
 
 
-class PredictiveModel(nn.Module):
+#: ``fn(obs, scaled_action) -> next_obs``: model-frame observations (see
+#: :class:`~sb3_dvpmc.common.frame.ModelFrame`) and actions scaled to ``[-1, 1]``, batch-first.
+DynamicsFn = Callable[[th.Tensor, th.Tensor], th.Tensor]
+
+
+class DynamicsModel(nn.Module, ABC):
+    """
+    Interface of the learned one-step dynamics models, :math:`\\Delta \\hat s_{t+1} = \\hat f(s_t, u_t)`.
+
+    Observations are in the model frame (:class:`~sb3_dvpmc.common.frame.ModelFrame`), actions scaled
+    to ``[-1, 1]``. Inputs and state-difference targets are standardised with statistics of the
+    data (:meth:`set_normalizers`, refreshed at every fit), and ``fixed_dim`` trailing entries of the
+    observation (the desired goal of goal-based tasks) are neither read nor changed. A model fits
+    minibatches (:meth:`begin_fit`, :meth:`minibatch`, :meth:`loss`), reports its validation logs
+    (:meth:`validation_logs`) and propagates imagined particles (:meth:`propagator`,
+    :attr:`n_particles`, :attr:`uncertainty_penalty`).
+
+    :param obs_dim: Size of the (flat) observation.
+    :param action_dim: Size of the action.
+    :param fixed_dim: Trailing entries of the observation held fixed.
+    """
+
+    #: Particles imagined per action sequence.
+    n_particles: int = 1
+    #: Weight of the standard deviation of the particles' returns in the score.
+    uncertainty_penalty: float = 0.0
+
+    def __init__(self, obs_dim: int, action_dim: int, fixed_dim: int = 0) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.action_dim = action_dim
+        self.fixed_dim = fixed_dim
+        self.moving_dim = obs_dim - fixed_dim
+        self.obs_normalizer = Normalizer((self.moving_dim,))
+        self.delta_normalizer = Normalizer((self.moving_dim,))
+
+    def _moving(self, obs: th.Tensor) -> th.Tensor:
+        return obs[..., : self.moving_dim]
+
+    def _with_fixed(self, moved: th.Tensor, obs: th.Tensor) -> th.Tensor:
+        if self.fixed_dim == 0:
+            return moved
+        return th.cat([moved, obs[..., self.moving_dim :]], dim=-1)
+
+    def set_normalizers(self, obs: np.ndarray, next_obs: np.ndarray) -> None:
+        """Input and target statistics from stored transitions ``(n, obs_dim)``."""
+        moving = self.moving_dim
+        self.obs_normalizer.set_from_data(obs[:, :moving])
+        self.delta_normalizer.set_from_data(next_obs[:, :moving] - obs[:, :moving])
+
+    def target(self, obs: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        """The training target: the standardised state difference."""
+        return self.delta_normalizer.normalize(self._moving(next_obs) - self._moving(obs))
+
+    @abstractmethod
+    def forward(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
+        """The deterministic prediction of the next observation (model frame)."""
+
+    @abstractmethod
+    def loss(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        """Training loss on a minibatch indexed as :meth:`minibatch` returns it."""
+
+    def can_fit(self, batch_size: int) -> bool:
+        """Whether minibatches of ``batch_size`` can train it (batch normalisation needs two samples)."""
+        return batch_size >= 2 or not any(isinstance(m, nn.BatchNorm1d) for m in self.modules())
+
+    def begin_fit(self, train_idx: th.Tensor) -> None:
+        """Called before the minibatches of a fit, with the indices of the training split."""
+
+    def minibatch(self, train_idx: th.Tensor, shared: th.Tensor) -> th.Tensor:
+        """
+        Indices of the model's training minibatch, given the indices ``shared`` (a uniform draw of the
+        training split ``train_idx``) that the reward and termination models train on.
+        """
+        return shared
+
+    def validation_logs(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> dict[str, float]:
+        """``model/dynamics_val_loss``: MSE of the standardised state differences on held-out transitions."""
+        error = self.predict_normalized(obs, action) - self.target(obs, next_obs)
+        return {"model/dynamics_val_loss": th.mean(error**2).item()}
+
+    @abstractmethod
+    def predict_normalized(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
+        """The deterministic prediction of the standardised state difference."""
+
+    def propagator(self, batch_size: int, generator: th.Generator | None = None) -> DynamicsFn:
+        """
+        The one-step function that moves ``batch_size`` imagined particles (rows) at every step of a
+        rollout; the deterministic model moves every row by its prediction.
+        """
+        return self
+
+
+class PredictiveModel(DynamicsModel):
     """
     Deterministic one-step predictive model :math:`\\hat f^\\phi(s_t, u_t) = \\Delta \\hat s_{t+1}`.
 
-    Seed 000 (Sec. IV.a, Algorithm 1 lines 18-19): an MLP with ReLU activations and optional batch
-    normalisation maps the state and action to the state difference, trained with the MSE of
-    Algorithm 1 line 19 and Adam. Inputs and targets are standardised with statistics of the data;
-    actions are expected already scaled to ``[-1, 1]`` (as SB3 stores them in its replay buffer).
+    Antonyshyn & Givigi, "Deep Model-Based Reinforcement Learning for Predictive Control of Robotic
+    Systems with Dense and Sparse Rewards" (J Intell Robot Syst 2024), Sec. IV.a and Algorithm 1
+    lines 18-19: an MLP with ReLU activations and optional batch normalisation maps the state and
+    action to the state difference, trained with the MSE of line 19 and Adam.
 
     :param obs_dim: Size of the (flat) observation.
     :param action_dim: Size of the action.
@@ -62,44 +158,26 @@ class PredictiveModel(nn.Module):
         batch_norm: bool = False,
         fixed_dim: int = 0,
     ) -> None:
-        super().__init__()
-        self.obs_dim = obs_dim
-        self.action_dim = action_dim
-        self.fixed_dim = fixed_dim
-        moving_dim = obs_dim - fixed_dim
-        self.obs_normalizer = Normalizer((moving_dim,))
-        self.delta_normalizer = Normalizer((moving_dim,))
-        self.net = build_mlp(moving_dim + action_dim, moving_dim, net_arch, activation_fn, batch_norm)
+        super().__init__(obs_dim, action_dim, fixed_dim)
+        self.net = build_mlp(self.moving_dim + action_dim, self.moving_dim, net_arch, activation_fn, batch_norm)
 
-    def _moving(self, obs: th.Tensor) -> th.Tensor:
-        return obs[..., : self.obs_dim - self.fixed_dim]
-
-    def set_normalizers(self, obs: np.ndarray, next_obs: np.ndarray) -> None:
-        """Input and target statistics from stored transitions ``(n, obs_dim)``."""
-        moving = self.obs_dim - self.fixed_dim
-        self.obs_normalizer.set_from_data(obs[:, :moving])
-        self.delta_normalizer.set_from_data(next_obs[:, :moving] - obs[:, :moving])
-
-    def forward_normalized(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
-        """Normalised state difference predicted for raw ``obs`` and scaled ``action``."""
+    def predict_normalized(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
         return self.net(th.cat([self.obs_normalizer.normalize(self._moving(obs)), action], dim=-1))
 
     def forward(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
-        """Predicted next observation (raw scale) for raw ``obs`` and scaled ``action``."""
-        moved = self._moving(obs) + self.delta_normalizer.unnormalize(self.forward_normalized(obs, action))
-        if self.fixed_dim == 0:
-            return moved
-        return th.cat([moved, obs[..., moved.shape[-1] :]], dim=-1)
+        """Predicted next observation for ``obs`` and scaled ``action``."""
+        moved = self._moving(obs) + self.delta_normalizer.unnormalize(self.predict_normalized(obs, action))
+        return self._with_fixed(moved, obs)
 
     def loss(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-        """MSE between predicted and true normalised state differences (seed 000, Algorithm 1 line 19)."""
-        target = self.delta_normalizer.normalize(self._moving(next_obs) - self._moving(obs))
-        return th.mean((self.forward_normalized(obs, action) - target) ** 2)
+        """MSE between predicted and true standardised state differences (Algorithm 1 line 19)."""
+        return th.mean((self.predict_normalized(obs, action) - self.target(obs, next_obs)) ** 2)
 
 
 class RewardModel(nn.Module):
     """
-    Learned reward :math:`\\hat r(s_t, u_t, s_{t+1})`, the improvement seed 000 suggests in its conclusion.
+    Learned reward :math:`\\hat r(s_t, u_t, s_{t+1})`, the improvement Antonyshyn & Givigi (2024) suggest in
+    their conclusion.
 
     The target is standardised with the reward statistics of the data.
 
@@ -159,7 +237,7 @@ class TerminationModel(nn.Module):
 
 class ValueModel(nn.Module):
     """
-    State-value function :math:`\\hat V^\\theta(s)` (seed 000, Sec. IV.b and Algorithm 1 line 16).
+    State-value function :math:`\\hat V^\\theta(s)` (Antonyshyn & Givigi 2024, Sec. IV.b and Algorithm 1 line 16).
 
     :param obs_dim: Size of the observation.
     :param net_arch: Hidden layer widths.

@@ -1,13 +1,12 @@
 """A learned policy prior that proposes action sequences to the planner."""
 
-from collections.abc import Callable
-
 import numpy as np
 import torch as th
 from torch import nn
 
 from sb3_dvpmc.common.models import build_mlp
 from sb3_dvpmc.common.normalization import Normalizer
+from sb3_dvpmc.common.rollout import ImaginedRollout
 
 
 class PolicyPrior(nn.Module):
@@ -18,9 +17,9 @@ class PolicyPrior(nn.Module):
     At planning time it proposes action sequences by imagination: starting from the current state,
     the action at every imagined step is the prior's action plus Gaussian noise, and the next state
     comes from the predictive model (as MPCMFRL samples its lookahead trajectories from its TRPO
-    policy, seed 001, Eq. 5). The planner scores these proposals with its own samples, so a prior
-    that imitates good plans starts each optimisation near them, and a poor prior costs nothing but
-    the proposals it replaces.
+    policy; Hong, Pajarinen & Peters, "Model-based Lookahead Reinforcement Learning", 2019, Eq. 5).
+    The planner scores these proposals with its own samples, so a prior that imitates good plans
+    starts each optimisation near them, and a poor prior costs nothing but the proposals it replaces.
 
     :param obs_dim: Size of the (flat) observation.
     :param action_dim: Size of the action.
@@ -47,7 +46,7 @@ class PolicyPrior(nn.Module):
         self.net = build_mlp(obs_dim, action_dim, net_arch, activation_fn)
 
     def forward(self, obs: th.Tensor) -> th.Tensor:
-        """The prior's action in ``[-1, 1]`` for raw observations."""
+        """The prior's action in ``[-1, 1]`` for model-frame observations."""
         return th.tanh(self.net(self.obs_normalizer.normalize(obs)))
 
     def loss(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
@@ -56,32 +55,30 @@ class PolicyPrior(nn.Module):
     def propose(
         self,
         obs: th.Tensor,
-        dynamics_fn: Callable[[th.Tensor, th.Tensor], th.Tensor],
+        rollout: ImaginedRollout,
         n_proposals: int,
         horizon: int,
         generator: th.Generator | None = None,
     ) -> th.Tensor:
         """
-        Action sequences imagined with the prior, one batched model call per step.
+        Action sequences imagined with the prior through the model's deterministic prediction.
 
-        :param obs: Current raw observations ``(n_envs, obs_dim)``.
-        :param dynamics_fn: ``(obs, scaled_action) -> next_obs``.
+        :param obs: Current observations ``(n_envs, obs_dim)`` (model frame).
+        :param rollout: The imagined rollout of the planner's model.
         :param n_proposals: Sequences per env.
         :param horizon: Length of each sequence.
         :param generator: Random generator of the noise.
         :return: Proposals ``(n_envs, n_proposals, horizon, action_dim)`` in ``[-1, 1]``.
         """
         n_envs = obs.shape[0]
-        state = obs.unsqueeze(1).expand(n_envs, n_proposals, obs.shape[-1]).reshape(n_envs * n_proposals, -1)
-        actions = []
-        for _ in range(horizon):
-            mean = self(state)
+
+        def act(step: int, state: th.Tensor) -> th.Tensor:
             noise = th.randn(state.shape[0], self.action_dim, device=obs.device, generator=generator)
             noise.view(n_envs, n_proposals, -1)[:, 0] = 0.0  # the first proposal of each env is the noise-free prior
-            action = (mean + self.noise_std * noise).clamp(-1.0, 1.0)
-            actions.append(action)
-            state = dynamics_fn(state, action)
-        return th.stack(actions, dim=1).reshape(n_envs, n_proposals, horizon, self.action_dim)
+            return (self(state) + self.noise_std * noise).clamp(-1.0, 1.0)
+
+        imagined = rollout(obs, policy=act, n_sequences=n_proposals, horizon=horizon, score=False, particles=False)
+        return imagined.actions
 
 
 def fit_prior(

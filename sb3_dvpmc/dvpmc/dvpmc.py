@@ -20,47 +20,72 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
-from sb3_dvpmc.common.buffer_utils import buffer_transitions
 from sb3_dvpmc.common.ensemble import check_ensemble_settings
 from sb3_dvpmc.common.goals import GoalReward, check_goal_env, check_goal_spaces, flatten_goal_obs, is_goal_based
 from sb3_dvpmc.common.model_fitting import fit_transition_models, validation_split
-from sb3_dvpmc.common.planners import PLANNERS, check_planner_settings, planner_parameters
+from sb3_dvpmc.common.planners import PLANNER_SETTINGS, PlannerSettings, planner_settings
 from sb3_dvpmc.common.prior import fit_prior
-from sb3_dvpmc.common.scoring import OBJECTIVES, TransitionFn
-from sb3_dvpmc.common.utils import check_finite_weights
-from sb3_dvpmc.dvpmc.policies import DVPMCPolicy, MlpPolicy, MultiInputPolicy
+from sb3_dvpmc.common.rollout import OBJECTIVES, TransitionFn
+from sb3_dvpmc.common.utils import ActingMixin, ActingSetting, check_finite_weights, check_not_in_policy_kwargs
+from sb3_dvpmc.dvpmc.policies import DVPMCPolicy, MlpPolicy, MultiInputPolicy, PlannerState
 
 SelfDVPMC = TypeVar("SelfDVPMC", bound="DVPMC")
 
-# DVPMC's own planner settings; each planner gets those its constructor accepts (MPPI has no elites).
+# DVPMC's own planner settings; each planner gets those it has (MPPI has no elites).
 _PLANNER_ARGS = ("horizon", "population_size", "n_elites", "n_iterations")
 
 
-def _planner_args(planner: str, values: dict[str, Any]) -> dict[str, Any]:
-    accepted = planner_parameters(planner)
-    return {name: values[name] for name in _PLANNER_ARGS if name in accepted}
+def dvpmc_planner_settings(acting: dict[str, Any]) -> PlannerSettings:
+    """
+    The planner settings of DVPMC's acting settings ``planner``, ``horizon``, ``population_size``,
+    ``n_elites``, ``n_iterations`` and ``planner_kwargs``.
+
+    :raises ValueError: ``"Invalid DVPMC hyperparameter name=value: requirement"``.
+    """
+    name, extra = acting["planner"], dict(acting["planner_kwargs"] or {})
+    if name not in PLANNER_SETTINGS:
+        raise ValueError(f"Invalid DVPMC hyperparameter planner={name!r}: supported planners are {sorted(PLANNER_SETTINGS)}")
+    accepted = PLANNER_SETTINGS[name].keys()
+    own = {key: acting[key] for key in _PLANNER_ARGS if key in accepted}
+    twice = sorted(set(extra) & set(_PLANNER_ARGS))
+    if twice:
+        raise ValueError(
+            f"Invalid DVPMC hyperparameter planner_kwargs={extra!r}: {twice} are DVPMC parameters; "
+            "set them as DVPMC(horizon=..., ...) only"
+        )
+    unknown = sorted(set(extra) - set(accepted))
+    if unknown:
+        others = sorted(set(accepted) - set(_PLANNER_ARGS))
+        raise ValueError(
+            f"Invalid DVPMC hyperparameter planner_kwargs={extra!r}: unknown keys {unknown}; {name!r} accepts {others}"
+        )
+    try:
+        return planner_settings(name, **own, **extra)
+    except ValueError as error:
+        raise ValueError(f"Invalid DVPMC hyperparameter {error}") from error
 
 
-class DVPMC(OffPolicyAlgorithm):
+class DVPMC(ActingMixin, OffPolicyAlgorithm):
     """
     Deep Value-and-Predictive-Model Control (DVPMC).
 
-    Seed 000 (Antonyshyn & Givigi, J Intell Robot Syst 2024, as re-implemented in the course report),
-    Algorithm 1: every action is chosen by a planner (CEM, line 11) that scores imagined trajectories
-    of a learned predictive model of state differences (lines 13, 18-19) with a state-value function
-    learned by TD(0) from the replay buffer (lines 14-16). SB3's machinery does the rest: the replay
+    Antonyshyn & Givigi, "Deep Model-Based Reinforcement Learning for Predictive Control of Robotic
+    Systems with Dense and Sparse Rewards" (J Intell Robot Syst 2024), Algorithm 1: every action is
+    chosen by a planner (CEM, line 11) that scores imagined trajectories of a learned predictive
+    model of state differences (lines 13, 18-19) with a state-value function learned by TD(0) from
+    the replay buffer (lines 14-16). SB3's machinery does the rest: the replay
     buffer, rollout collection, ``learning_starts``, ``train_freq``/``gradient_steps``, action noise,
     callbacks and the logger.
 
-    Goal-based tasks (the seed's flag g, Algorithm 1 lines 23-29) are detected, not configured: a Dict
+    Goal-based tasks (the paper's sparse-reward flag g, Algorithm 1 lines 23-29) are detected, not configured: a Dict
     observation space with ``observation``/``achieved_goal``/``desired_goal`` and
     ``replay_buffer_class=HerReplayBuffer`` (SB3's, which relabels with achieved goals). The value
     model becomes V(s, g), trained by TD on the buffer's relabelled minibatches, and the planner scores
     predicted achieved goals with the env's own ``compute_reward`` (see ``docs/her.md``).
 
-    Differences to the seed, all optional: the default objective ``"reward_value"`` adds a learned
-    reward model (the seed's suggested improvement) and a learned termination classifier that cuts
-    imagined trajectories; ``objective="value", learn_termination=False`` is the seed's objective.
+    Differences to the paper, all optional: the default objective ``"reward_value"`` adds a learned
+    reward model (an improvement the paper suggests) and a learned termination classifier that cuts
+    imagined trajectories; ``objective="value", learn_termination=False`` is the paper's objective.
 
     :param policy: The policy model to use (``"MlpPolicy"``, ``"MultiInputPolicy"`` for goal-based Dict
         observations, or :class:`DVPMCPolicy`).
@@ -78,9 +103,9 @@ class DVPMC(OffPolicyAlgorithm):
         ``HerReplayBuffer`` for goal-based tasks).
     :param replay_buffer_kwargs: Keyword arguments of the replay buffer.
     :param optimize_memory_usage: SB3's memory-efficient replay buffer variant.
-    :param planner: Planner name: ``"cem"`` (the seed's), ``"mppi"`` or ``"icem"`` (see
+    :param planner: Planner name: ``"cem"`` (the paper's), ``"mppi"`` or ``"icem"`` (see
         :mod:`sb3_dvpmc.common.planners` and ``docs/dvpmc.md``).
-    :param objective: Trajectory score, ``"reward_value"`` (default) or ``"value"`` (the seed's).
+    :param objective: Trajectory score, ``"reward_value"`` (default) or ``"value"`` (the paper's).
     :param horizon: Planning horizon H, at least 1.
     :param population_size: Action sequences sampled per planner iteration, at least 1.
     :param n_elites: Elite sequences of CEM and iCEM, between 1 and ``population_size`` (MPPI has none
@@ -90,13 +115,14 @@ class DVPMC(OffPolicyAlgorithm):
         for MPPI ``temperature``, ``noise_std``, ``smoothing``; for iCEM ``decay``, ``keep_elites``,
         ``noise_beta``, ``smoothing``, ``init_std``, ``min_std``.
     :param model_train_freq: When to fit the predictive, reward and termination models: an int
-        ``N`` (every N env steps) or ``"episode"`` (whenever an episode ended, as in the seed).
+        ``N`` (every N env steps) or ``"episode"`` (whenever an episode ended, as in the paper).
     :param model_gradient_steps: Adam steps per model fit.
     :param model_batch_size: Minibatch size of model fitting.
     :param model_learning_rate: Adam learning rate of the models.
     :param validation_fraction: Fraction of stored transitions held out to report validation loss.
     :param reward_fn: Known reward ``fn(obs, action, next_obs) -> (batch,)`` on torch tensors, with
-        actions in env units; used instead of the learned reward model.
+        observations as the value model sees them (after ``VecNormalize``, if any) and actions in env
+        units; used instead of the learned reward model.
     :param termination_fn: Known termination ``fn(obs, action, next_obs) -> (batch,)`` (bool or
         probability); used instead of the learned termination model.
     :param learn_termination: Learn a termination classifier on the ``terminated`` flags.
@@ -105,7 +131,7 @@ class DVPMC(OffPolicyAlgorithm):
         actions at every model fit and proposes sequences imagined through the predictive model;
         ``policy_kwargs`` may set ``prior_net_arch`` and ``prior_noise_std``.
     :param dynamics_model: The predictive model: ``"deterministic"`` (default, one MLP trained with
-        the MSE, as in the seed) or ``"ensemble"`` (a probabilistic ensemble trained with the
+        the MSE, as in the paper) or ``"ensemble"`` (a probabilistic ensemble trained with the
         Gaussian NLL on bootstrap resamples, whose imagined trajectories are PETS particles; see
         ``docs/dvpmc.md``, section "Deterministic model or probabilistic ensemble").
     :param ensemble_kwargs: Settings of ``dynamics_model="ensemble"`` (refused otherwise), a dict with
@@ -115,7 +141,10 @@ class DVPMC(OffPolicyAlgorithm):
         it is handed to a new member at every step; ``"mean"``: no sampling, the mean over members)
         and ``uncertainty_penalty`` (0.0, lambda of the score mean - lambda * std over the particles'
         returns). Planning costs about ``n_particles`` times the deterministic model's.
-    :param policy_kwargs: Additional arguments of the policy (network sizes, ``batch_norm``, ...).
+    :param policy_kwargs: The policy's network settings (``dynamics_net_arch``, ``value_net_arch``,
+        ``reward_net_arch``, ``termination_net_arch``, ``prior_net_arch``, ``prior_noise_std``,
+        ``activation_fn``, ``batch_norm``, ``compile_models``, ``optimizer_class``, ``optimizer_kwargs``);
+        DVPMC's own settings given there too raise a ``ValueError`` naming both places.
     :param stats_window_size: Window size for the rollout logging.
     :param tensorboard_log: The log location for TensorBoard (if None, no logging).
     :param verbose: Verbosity level: 0 none, 1 info, 2 debug.
@@ -126,6 +155,14 @@ class DVPMC(OffPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "MultiInputPolicy": MultiInputPolicy}
     policy: DVPMCPolicy
+
+    # Acting settings: read as attributes, changed with ``set_acting(...)``.
+    planner = ActingSetting()
+    horizon = ActingSetting()
+    population_size = ActingSetting()
+    n_elites = ActingSetting()
+    n_iterations = ActingSetting()
+    planner_kwargs = ActingSetting()
 
     def __init__(
         self,
@@ -171,12 +208,7 @@ class DVPMC(OffPolicyAlgorithm):
     ) -> None:
         # Invalid hyperparameters fail before any environment is built or any training starts.
         self._check_hyperparameters(
-            planner=planner,
             objective=objective,
-            horizon=horizon,
-            population_size=population_size,
-            n_elites=n_elites,
-            n_iterations=n_iterations,
             model_train_freq=model_train_freq,
             model_gradient_steps=model_gradient_steps,
             model_batch_size=model_batch_size,
@@ -184,12 +216,34 @@ class DVPMC(OffPolicyAlgorithm):
             gamma=gamma,
             tau=tau,
             prior_fraction=prior_fraction,
+        )
+        acting = dict(
+            planner=planner,
+            horizon=horizon,
+            population_size=population_size,
+            n_elites=n_elites,
+            n_iterations=n_iterations,
             planner_kwargs=dict(planner_kwargs or {}),
         )
+        self.planner_settings = dvpmc_planner_settings(acting)
         try:
             ensemble_settings = check_ensemble_settings(dynamics_model, ensemble_kwargs)
         except ValueError as error:
             raise ValueError(f"Invalid DVPMC hyperparameter: {error}") from error
+        own = dict(
+            acting,
+            gamma=gamma,
+            objective=objective,
+            model_learning_rate=model_learning_rate,
+            reward_fn=reward_fn,
+            termination_fn=termination_fn,
+            learn_termination=learn_termination,
+            prior_fraction=prior_fraction,
+            dynamics_model=dynamics_model,
+            ensemble_kwargs=ensemble_kwargs,
+            planner_seed=seed,
+        )
+        check_not_in_policy_kwargs("DVPMC", own, policy_kwargs)
         if dynamics_model == "ensemble" and (policy_kwargs or {}).get("batch_norm"):
             raise ValueError(
                 "Invalid DVPMC hyperparameter: policy_kwargs batch_norm=True is not supported with dynamics_model='ensemble'"
@@ -232,13 +286,8 @@ class DVPMC(OffPolicyAlgorithm):
             supported_action_spaces=None,  # checked above, with a ValueError that says what is supported
             support_multi_env=True,
         )
-        self.planner = planner
+        self._acting = acting
         self.objective = objective
-        self.horizon = horizon
-        self.population_size = population_size
-        self.n_elites = n_elites
-        self.n_iterations = n_iterations
-        self.planner_kwargs = dict(planner_kwargs or {})
         self.model_train_freq = model_train_freq
         self.model_gradient_steps = model_gradient_steps
         self.model_batch_size = model_batch_size
@@ -257,6 +306,8 @@ class DVPMC(OffPolicyAlgorithm):
         self._n_skipped_updates = 0
         self._planning_time = 0.0
         self._planning_calls = 0
+        #: The planner memory of the training envs (SB3's ``state`` of the rollout's ``predict`` calls).
+        self._planner_state: PlannerState | None = None
 
         if _init_setup_model:
             self._setup_model()
@@ -269,23 +320,11 @@ class DVPMC(OffPolicyAlgorithm):
         def is_int(value: Any) -> bool:
             return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
-        if params["planner"] not in PLANNERS:
-            raise bad("planner", f"supported planners are {sorted(PLANNERS)}")
         if params["objective"] not in OBJECTIVES:
             raise bad("objective", f"supported objectives are {list(OBJECTIVES)}")
         for name in ("model_gradient_steps", "model_batch_size"):
             if not is_int(params[name]) or params[name] < 1:
                 raise bad(name, "it must be an integer >= 1")
-        planner_args = _planner_args(params["planner"], params)
-        accepted = planner_parameters(params["planner"]) - set(_PLANNER_ARGS)
-        unknown = set(params["planner_kwargs"]) - accepted
-        if unknown:
-            raise bad("planner_kwargs", f"unknown keys {sorted(unknown)}; {params['planner']!r} accepts {sorted(accepted)}")
-        # The planner validates its own settings; building a throwaway one keeps a single set of rules.
-        try:
-            check_planner_settings(params["planner"], **planner_args, **params["planner_kwargs"])
-        except ValueError as error:
-            raise ValueError(f"Invalid DVPMC hyperparameter {error}") from error
         freq = params["model_train_freq"]
         if not (freq == "episode" or (is_int(freq) and freq >= 1)):
             raise bad("model_train_freq", "it must be an integer >= 1 (env steps) or 'episode'")
@@ -326,26 +365,33 @@ class DVPMC(OffPolicyAlgorithm):
             )
 
     def _setup_model(self) -> None:
-        self.policy_kwargs.update(dynamics_model=self.dynamics_model, ensemble_kwargs=self.ensemble_kwargs)
-        self.policy_kwargs.update(
-            dict(
-                gamma=self.gamma,
-                objective=self.objective,
-                planner=self.planner,
-                planner_kwargs=dict(
-                    **_planner_args(self.planner, {name: getattr(self, name) for name in _PLANNER_ARGS}),
-                    **self.planner_kwargs,
-                ),
-                model_learning_rate=self.model_learning_rate,
-                reward_fn=self.reward_fn,
-                termination_fn=self.termination_fn,
-                learn_termination=self.learn_termination,
-                prior_fraction=self.prior_fraction,
-                planner_seed=0 if self.seed is None else int(self.seed),
-            )
+        # The policy gets DVPMC's settings from here, next to the user's network settings; the
+        # user's policy_kwargs stay as given (they are saved as such).
+        user_kwargs = self.policy_kwargs
+        self.policy_kwargs = dict(
+            user_kwargs,
+            gamma=self.gamma,
+            objective=self.objective,
+            planner=self.planner_settings,
+            model_learning_rate=self.model_learning_rate,
+            reward_fn=self.reward_fn,
+            termination_fn=self.termination_fn,
+            learn_termination=self.learn_termination,
+            prior_fraction=self.prior_fraction,
+            dynamics_model=self.dynamics_model,
+            ensemble_kwargs=self.ensemble_kwargs,
+            planner_seed=0 if self.seed is None else int(self.seed),
         )
-        super()._setup_model()
+        try:
+            super()._setup_model()
+        finally:
+            self.policy_kwargs = user_kwargs
         self._attach_goal_reward()
+
+    def _apply_acting(self, acting: dict[str, Any]) -> None:
+        self.planner_settings = dvpmc_planner_settings(acting)
+        self.policy.set_planner(self.planner_settings)
+        self._planner_state = None  # the training memory was made for the old settings
 
     def _attach_goal_reward(self) -> None:
         # The planner's rewards of imagined goals come from the env, which is never saved with the model.
@@ -356,6 +402,8 @@ class DVPMC(OffPolicyAlgorithm):
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(env, force_reset=force_reset)
+        if force_reset:
+            self._planner_state = None
         self._attach_goal_reward()
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -368,13 +416,30 @@ class DVPMC(OffPolicyAlgorithm):
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
     ) -> tuple[np.ndarray, np.ndarray]:
+        if self.num_timesteps < learning_starts:
+            return super()._sample_action(learning_starts, action_noise, n_envs)
+        # Planned actions, with the training envs' own planner memory (no evaluation touches it).
         start = time.perf_counter()
-        planned = self.num_timesteps >= learning_starts
-        action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
-        if planned:
-            self._planning_time += time.perf_counter() - start
-            self._planning_calls += 1
-        return action, buffer_action
+        assert self._last_obs is not None
+        unscaled, self._planner_state = self.policy.predict(self._last_obs, state=self._planner_state)
+        self._planning_time += time.perf_counter() - start
+        self._planning_calls += 1
+        scaled = self.policy.scale_action(unscaled)
+        if action_noise is not None:
+            scaled = np.clip(scaled + action_noise(), -1, 1)
+        return self.policy.unscale_action(scaled), scaled
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: Any = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, Any]:
+        if reset_num_timesteps or self._last_obs is None:
+            self._planner_state = None  # SB3 resets the envs: every episode starts afresh
+        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
 
     def _store_transition(
         self,
@@ -401,10 +466,12 @@ class DVPMC(OffPolicyAlgorithm):
                     f"The environment returned a non-finite terminal observation at timestep {self.num_timesteps}."
                 )
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
-        done_idx = np.flatnonzero(dones).tolist()
-        if done_idx:
-            self._episodes_since_model_fit += len(done_idx)
-            self.policy.planner.reset(done_idx, n_envs=len(dones))
+        if np.any(dones):
+            self._episodes_since_model_fit += int(np.sum(dones))
+            if self._planner_state is not None:
+                memory = self.policy.memory_from_state(self._planner_state, len(dones))
+                assert memory is not None
+                self._planner_state = self.policy.memory_to_state(self.policy.planner.forget(memory, th.as_tensor(dones)))
 
     # ---------------------------------------------------------------- learning
     def _model_fit_due(self) -> bool:
@@ -418,13 +485,13 @@ class DVPMC(OffPolicyAlgorithm):
     def fit_models(self) -> dict[str, float]:
         """
         Fit the predictive model (and the reward and termination models) on the stored transitions
-        (seed 000, Algorithm 1 lines 18-19), with a held-out validation split.
+        (Algorithm 1 lines 18-19), with a held-out validation split.
 
         :return: The logged losses.
         """
         assert self.replay_buffer is not None
         policy = self.policy
-        data = buffer_transitions(self.replay_buffer, self._vec_normalize_env)
+        data = policy.frame.dataset(self.replay_buffer, self._vec_normalize_env)
         n_total = len(data["obs"])
         if n_total == 0:
             return {}
@@ -489,7 +556,7 @@ class DVPMC(OffPolicyAlgorithm):
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         """
         Fit the models when due, then ``gradient_steps`` TD(0) updates of the value model
-        (seed 000, Algorithm 1 lines 15-16): the target is :math:`r + \\gamma (1 - d) V_{target}(s')`
+        (Algorithm 1 lines 15-16): the target is :math:`r + \\gamma (1 - d) V_{target}(s')`
         with :math:`d` the ``terminated`` flag only, so time-limit truncations bootstrap.
         """
         assert self.replay_buffer is not None

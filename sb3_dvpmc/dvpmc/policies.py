@@ -1,6 +1,5 @@
 """Policy of DVPMC: the learned models plus the planner that acts through them."""
 
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -10,48 +9,57 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_dvpmc.common.ensemble import ProbabilisticEnsemble, check_ensemble_settings
+from sb3_dvpmc.common.ensemble import make_dynamics
+from sb3_dvpmc.common.frame import ModelFrame
 from sb3_dvpmc.common.goals import check_goal_spaces, flatten_goal_obs, goal_dims
-from sb3_dvpmc.common.models import PredictiveModel, RewardModel, TerminationModel, ValueModel
-from sb3_dvpmc.common.planners import BasePlanner, make_planner
+from sb3_dvpmc.common.models import RewardModel, TerminationModel, ValueModel
+from sb3_dvpmc.common.planners import BasePlanner, CEMSettings, PlannerMemory, PlannerSettings, make_planner
 from sb3_dvpmc.common.prior import PolicyPrior
-from sb3_dvpmc.common.scoring import OBJECTIVES, TrajectoryScorer, TransitionFn
+from sb3_dvpmc.common.rollout import OBJECTIVES, ImaginedRollout, TransitionFn
+
+#: The planner memory as SB3's ``state``: one numpy array per memory entry, in the planner's order.
+PlannerState = tuple[np.ndarray, ...]
 
 
 class DVPMCPolicy(BasePolicy):
     """
     Policy for DVPMC: predictive model, value model (with its target), optional reward and
     termination models, and a sampling planner that picks every action by scoring imagined
-    trajectories (seed 000, Algorithm 1 line 11).
+    trajectories (Antonyshyn & Givigi, "Deep Model-Based Reinforcement Learning for Predictive
+    Control of Robotic Systems with Dense and Sparse Rewards", J Intell Robot Syst 2024, Algorithm 1
+    line 11). The models live in the model frame of :attr:`frame` (the observations and rewards
+    the value model is trained on, actions scaled to ``[-1, 1]``).
 
     With a goal-based Dict observation space (``observation``, ``achieved_goal``, ``desired_goal``,
-    seed 000 Algorithm 1 with the flag g set) the models work on the flat layout
+    the paper's sparse-reward case, Algorithm 1 lines 23-29) the models work on the flat layout
     ``[observation, achieved_goal, desired_goal]``: the predictive model predicts the next observation
     and achieved goal and holds the desired goal fixed, the value model is V(s, g) on the standardised
     layout, and imagined rewards come from the env's ``compute_reward`` (:attr:`goal_reward`, attached
     by the algorithm) instead of a learned reward model.
 
-    ``predict()`` plans; with ``deterministic=True`` the planner's random numbers come from a
-    generator reseeded with ``planner_seed`` at every call, so a model and its saved copy act alike.
+    ``predict()`` plans from the planner memory passed as SB3's ``state`` (the warm start; ``None``
+    for envs that just started) and returns the new memory as the next ``state``; with
+    ``deterministic=True`` the planner's random numbers come from a generator reseeded with
+    ``planner_seed`` at every call, so the same arguments give the same action, also after a save
+    and load. The algorithm owns every setting but the networks' and passes them here.
 
     :param observation_space: Observation space (a flat ``Box`` or a goal-based ``Dict``).
     :param action_space: Action space (a ``Box``).
     :param lr_schedule: Learning-rate schedule of the value model.
     :param gamma: Discount factor used to score trajectories.
-    :param objective: ``"value"`` or ``"reward_value"`` (see :class:`~sb3_dvpmc.common.scoring.TrajectoryScorer`).
-    :param planner: Planner name (``"cem"``, ``"mppi"`` or ``"icem"``).
-    :param planner_kwargs: Planner settings (``horizon``, ``population_size``, ``n_elites``, ...).
+    :param objective: ``"value"`` or ``"reward_value"`` (see :class:`~sb3_dvpmc.common.rollout.ImaginedRollout`).
+    :param planner: The planner's settings (:class:`~sb3_dvpmc.common.planners.PlannerSettings`).
     :param dynamics_net_arch: Hidden layers of the predictive model.
     :param value_net_arch: Hidden layers of the value model.
     :param reward_net_arch: Hidden layers of the reward model.
     :param termination_net_arch: Hidden layers of the termination classifier.
-    :param activation_fn: Activation of all networks (ReLU, as in the seed).
-    :param batch_norm: Batch normalisation in the predictive model (the seed's choice).
+    :param activation_fn: Activation of all networks (ReLU, as in the paper).
+    :param batch_norm: Batch normalisation in the predictive model (the paper's choice).
     :param model_learning_rate: Adam learning rate of the predictive, reward and termination models.
-    :param reward_fn: Known reward ``fn(obs, action, next_obs)`` on torch tensors (env-scale actions);
-        replaces the learned reward model.
-    :param termination_fn: Known termination ``fn(obs, action, next_obs)`` returning booleans or
-        probabilities; replaces the learned termination model.
+    :param reward_fn: Known reward ``fn(obs, action, next_obs)`` on torch tensors (model-frame
+        observations, env-unit actions); replaces the learned reward model.
+    :param termination_fn: Known termination ``fn(obs, action, next_obs)`` (same units) returning
+        booleans or probabilities; replaces the learned termination model.
     :param learn_termination: Learn a termination classifier when no ``termination_fn`` is given.
     :param planner_seed: Seed of the planner's generator for deterministic predictions.
     :param prior_fraction: Fraction of the planner's population proposed by a learned policy prior
@@ -59,16 +67,12 @@ class DVPMCPolicy(BasePolicy):
         ``[0, 1)``; 0 disables the prior.
     :param prior_net_arch: Hidden layers of the policy prior.
     :param prior_noise_std: Noise added to the prior's actions in its proposals (normalised units).
-    :param dynamics_model: ``"deterministic"`` (a :class:`~sb3_dvpmc.common.models.PredictiveModel`)
-        or ``"ensemble"`` (a :class:`~sb3_dvpmc.common.ensemble.ProbabilisticEnsemble` with PETS
-        trajectory sampling; its members use ``dynamics_net_arch``).
-    :param ensemble_kwargs: Settings of the ensemble, only with ``dynamics_model="ensemble"``:
-        ``n_members`` (5), ``n_particles`` (20, particles per action sequence), ``propagation``
-        (``"tsinf"``, ``"ts1"`` or ``"mean"``) and ``uncertainty_penalty`` (0.0, the weight of the
-        standard deviation of the particles' returns).
-    :param compile_models: Plan with ``torch.compile``-d copies of the predictive (deterministic MLP
-        only), reward, termination and value models (they share the parameters, so training is
-        unchanged). The first planning calls of every new batch shape pay the compilation.
+    :param dynamics_model: ``"deterministic"`` or ``"ensemble"`` (see
+        :func:`~sb3_dvpmc.common.ensemble.make_dynamics`; the ensemble's members use ``dynamics_net_arch``).
+    :param ensemble_kwargs: Settings of the ensemble (see :func:`~sb3_dvpmc.common.ensemble.check_ensemble_settings`).
+    :param compile_models: Plan with ``torch.compile``-d copies of the deterministic predictive model,
+        reward, termination and value models (they share the parameters, so training is unchanged).
+        The first planning calls of every new batch shape pay the compilation.
     :param optimizer_class: Optimiser class (Adam by default).
     :param optimizer_kwargs: Extra keyword arguments of the optimisers.
     :param normalize_images: Unused (images are not supported), kept for SB3's interface.
@@ -84,8 +88,7 @@ class DVPMCPolicy(BasePolicy):
         lr_schedule: Schedule,
         gamma: float = 0.99,
         objective: str = "reward_value",
-        planner: str = "cem",
-        planner_kwargs: dict[str, Any] | None = None,
+        planner: PlannerSettings | None = None,
         dynamics_net_arch: list[int] | None = None,
         value_net_arch: list[int] | None = None,
         reward_net_arch: list[int] | None = None,
@@ -117,12 +120,10 @@ class DVPMCPolicy(BasePolicy):
         )
         if objective not in OBJECTIVES:
             raise ValueError(f"Unknown objective={objective!r}; supported objectives: {list(OBJECTIVES)}")
+        if not 0.0 <= prior_fraction < 1.0:
+            raise ValueError(f"prior_fraction={prior_fraction!r}: it must be in [0, 1) (0 disables the policy prior)")
         assert isinstance(action_space, spaces.Box)
-        self.dynamics_model = dynamics_model
-        self.ensemble_kwargs = check_ensemble_settings(dynamics_model, ensemble_kwargs)
-        if dynamics_model == "ensemble" and batch_norm:
-            raise ValueError("batch_norm=True is not supported with dynamics_model='ensemble'; use batch_norm=False.")
-        # The seed's flag g: the algorithm only lets goal-based Dict spaces through with HerReplayBuffer.
+        # The paper's sparse-reward case: the algorithm only lets goal-based Dict spaces through with HerReplayBuffer.
         self.goal_based = isinstance(observation_space, spaces.Dict)
         fixed_dim = 0
         if self.goal_based:
@@ -138,12 +139,13 @@ class DVPMCPolicy(BasePolicy):
         self.goal_reward: TransitionFn | None = None
         self.gamma = gamma
         self.objective = objective
-        self.planner_name = planner
-        self.planner_kwargs = dict(planner_kwargs or {})
+        self.dynamics_model = dynamics_model
+        self.ensemble_kwargs = ensemble_kwargs
         self.dynamics_net_arch = list(dynamics_net_arch or [200, 200])
         self.value_net_arch = list(value_net_arch or [256, 256])
         self.reward_net_arch = list(reward_net_arch or [64, 64])
         self.termination_net_arch = list(termination_net_arch or [64, 64])
+        self.prior_net_arch = list(prior_net_arch or [256, 256])
         self.activation_fn = activation_fn
         self.batch_norm = batch_norm
         self.model_learning_rate = model_learning_rate
@@ -151,10 +153,7 @@ class DVPMCPolicy(BasePolicy):
         self.termination_fn = termination_fn
         self.learn_termination = learn_termination
         self.planner_seed = planner_seed
-        if not 0.0 <= prior_fraction < 1.0:
-            raise ValueError(f"prior_fraction={prior_fraction!r}: it must be in [0, 1) (0 disables the policy prior)")
         self.prior_fraction = prior_fraction
-        self.prior_net_arch = list(prior_net_arch or [256, 256])
         self.prior_noise_std = prior_noise_std
         self.compile_models = bool(compile_models)
         # Compiled planning copies, outside the module tree so that state_dict() and save() ignore them.
@@ -162,17 +161,11 @@ class DVPMCPolicy(BasePolicy):
 
         action_dim = int(np.prod(action_space.shape))
         self.obs_dim, self.action_dim = obs_dim, action_dim
-        self.planner: BasePlanner = make_planner(planner, action_dim, **self.planner_kwargs)
-        self._action_low = th.as_tensor(action_space.low, dtype=th.float32)
-        self._action_high = th.as_tensor(action_space.high, dtype=th.float32)
-
-        self.dynamics: PredictiveModel | ProbabilisticEnsemble
-        if dynamics_model == "ensemble":
-            self.dynamics = ProbabilisticEnsemble(
-                obs_dim, action_dim, self.dynamics_net_arch, activation_fn, fixed_dim, self.ensemble_kwargs["n_members"]
-            )
-        else:
-            self.dynamics = PredictiveModel(obs_dim, action_dim, self.dynamics_net_arch, activation_fn, batch_norm, fixed_dim)
+        self.frame = ModelFrame(action_space, obs_dim, raw=False)
+        self.set_planner(planner or CEMSettings())
+        self.dynamics = make_dynamics(
+            dynamics_model, obs_dim, action_dim, self.dynamics_net_arch, activation_fn, batch_norm, fixed_dim, ensemble_kwargs
+        )
         self.value = ValueModel(obs_dim, self.value_net_arch, activation_fn, normalize_input=self.goal_based)
         self.value_target = ValueModel(obs_dim, self.value_net_arch, activation_fn, normalize_input=self.goal_based)
         self.value_target.load_state_dict(self.value.state_dict())
@@ -207,13 +200,18 @@ class DVPMCPolicy(BasePolicy):
             else None
         )
 
+    def set_planner(self, settings: PlannerSettings) -> None:
+        """Plan with a new planner of ``settings`` from now on (memories of other settings start afresh)."""
+        self.planner: BasePlanner = make_planner(settings, self.action_dim)
+        self.planner_settings = settings
+
     @property
     def n_proposals(self) -> int:
         """Sequences per env that the policy prior proposes to the planner at every call."""
-        population = int(getattr(self.planner, "population_size", 0))
+        population = int(getattr(self.planner_settings, "population_size", 0))
         if self.prior is None or population < 2:
             return 0
-        return min(max(1, round(self.prior_fraction * population)), self.planner.max_proposals())
+        return min(max(1, round(self.prior_fraction * population)), self.planner_settings.max_proposals())
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -221,8 +219,7 @@ class DVPMCPolicy(BasePolicy):
             dict(
                 gamma=self.gamma,
                 objective=self.objective,
-                planner=self.planner_name,
-                planner_kwargs=self.planner_kwargs,
+                planner=self.planner_settings,
                 dynamics_net_arch=self.dynamics_net_arch,
                 value_net_arch=self.value_net_arch,
                 reward_net_arch=self.reward_net_arch,
@@ -239,7 +236,7 @@ class DVPMCPolicy(BasePolicy):
                 prior_noise_std=self.prior_noise_std,
                 compile_models=self.compile_models,
                 dynamics_model=self.dynamics_model,
-                ensemble_kwargs=dict(self.ensemble_kwargs) or None,
+                ensemble_kwargs=self.ensemble_kwargs,
                 optimizer_class=self.optimizer_class,
                 optimizer_kwargs=self.optimizer_kwargs,
                 lr_schedule=self._dummy_schedule,
@@ -247,38 +244,25 @@ class DVPMCPolicy(BasePolicy):
         )
         return data
 
-    def _load_from_state_dict(self, state_dict: Any, prefix: str, *args: Any, **kwargs: Any) -> None:
-        # Models saved before the policy prior existed have no ``prior_fitted`` flag: they had no prior.
-        state_dict.setdefault(prefix + "prior_fitted", th.zeros((), dtype=th.bool))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
-    # The planner's warm start travels with state_dict(), hence with save()/load().
-    def get_extra_state(self) -> dict[str, th.Tensor]:
-        return self.planner.get_state()
-
-    def set_extra_state(self, state: Any) -> None:
-        self.planner.set_state(dict(state), device=self.termination_seen.device)
-
-    def _env_action(self, scaled_action: th.Tensor) -> th.Tensor:
-        low, high = self._action_low.to(scaled_action.device), self._action_high.to(scaled_action.device)
-        return low + 0.5 * (scaled_action + 1.0) * (high - low)
-
     def _planning_module(self, name: str) -> Any:
         """The module ``name`` for planning: itself, or with ``compile_models`` its compiled copy."""
         module = getattr(self, name)
-        if not self.compile_models or module is None or isinstance(module, ProbabilisticEnsemble):
+        # The ensemble plans through its particle propagators, which are not compiled.
+        if not self.compile_models or module is None or (name == "dynamics" and module.n_particles > 1):
             return module
         if name not in self._compiled:
             self._compiled[name] = th.compile(module)
         return self._compiled[name]
 
-    def make_scorer(self, generator: th.Generator | None = None) -> TrajectoryScorer:
-        """
-        The trajectory scorer for the current models and settings.
+    def _in_env_units(self, fn: TransitionFn) -> TransitionFn:
+        # A known function takes env-unit actions; the rollout's are scaled to [-1, 1].
+        def wrapped(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+            return fn(obs, self.frame.unscale_action(action), next_obs).float()
 
-        :param generator: Generator of the ensemble's random numbers (member draws of TS-1, sampling
-            noise); ``None``: torch's global generator. Unused by the deterministic model.
-        """
+        return wrapped
+
+    def make_rollout(self) -> ImaginedRollout:
+        """The imagined rollout of the current models and settings, scored by :attr:`objective`."""
         reward_fn: TransitionFn | None
         if self.goal_based:
             reward_fn = self.goal_reward
@@ -288,95 +272,106 @@ class DVPMCPolicy(BasePolicy):
                     "pass env= to DVPMC.load() or call set_env(), or use objective='value'."
                 )
         elif self.reward_fn is not None:
-            user_reward = self.reward_fn
-
-            def reward_fn(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-                return user_reward(obs, self._env_action(action), next_obs).float()
-
+            reward_fn = self._in_env_units(self.reward_fn)
         else:
-            assert self.reward_model is not None
             reward_fn = self._planning_module("reward_model")
 
         termination_fn: TransitionFn | None = None
         if self.termination_fn is not None:
-            user_termination = self.termination_fn
-
-            def termination_fn(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-                return user_termination(obs, self._env_action(action), next_obs).float()
-
+            termination_fn = self._in_env_units(self.termination_fn)
         elif self.termination_model is not None and bool(self.termination_seen):
             model = self._planning_module("termination_model")
 
             def termination_fn(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
                 return model(next_obs)
 
-        if isinstance(self.dynamics, ProbabilisticEnsemble):
-            ensemble, settings = self.dynamics, self.ensemble_kwargs
+        dynamics = self._planning_module("dynamics")
+        return ImaginedRollout(dynamics, self._planning_module("value"), reward_fn, termination_fn, self.objective, self.gamma)
 
-            def propagator(batch_size: int) -> Callable[[th.Tensor, th.Tensor], th.Tensor]:
-                return ensemble.make_propagator(batch_size, settings["propagation"], generator)
+    def plan(
+        self, obs: th.Tensor, memory: PlannerMemory | None = None, deterministic: bool = False
+    ) -> tuple[th.Tensor, PlannerMemory]:
+        """
+        Plan actions in ``[-1, 1]`` for a batch of model-frame observations ``(n_envs, obs_dim)``.
 
-            return TrajectoryScorer(
-                self.dynamics,
-                self._planning_module("value"),
-                reward_fn,
-                termination_fn,
-                self.objective,
-                self.gamma,
-                n_particles=settings["n_particles"],
-                uncertainty_penalty=settings["uncertainty_penalty"],
-                propagator=propagator,
-            )
-        return TrajectoryScorer(
-            self._planning_module("dynamics"),
-            self._planning_module("value"),
-            reward_fn,
-            termination_fn,
-            self.objective,
-            self.gamma,
-        )
-
-    def plan(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
-        """Plan actions in ``[-1, 1]`` for a batch of raw observations ``(n_envs, obs_dim)``."""
+        :param obs: The observations.
+        :param memory: The planner memory of these envs (``None``: they just started).
+        :param deterministic: Draw the planner's random numbers from a generator seeded with ``planner_seed``.
+        :return: The actions and the new memory.
+        """
         generator = None
         if deterministic:
             generator = th.Generator(device=obs.device)
             generator.manual_seed(self.planner_seed)
+        rollout = self.make_rollout()
+        rollout.generator = generator
         proposals = None
         if self.prior is not None and bool(self.prior_fitted) and self.n_proposals > 0:
-            proposals = self.prior.propose(obs, self.dynamics, self.n_proposals, self.planner.horizon, generator)
-        return self.planner.plan(obs, self.make_scorer(generator=generator), generator=generator, proposals=proposals)
+            proposals = self.prior.propose(obs, rollout, self.n_proposals, self.planner.horizon, generator)
+        return self.planner.plan(obs, rollout.score, memory, generator=generator, proposals=proposals)
+
+    def _flat_obs(self, observation: PyTorchObs) -> th.Tensor:
+        if isinstance(observation, dict):
+            return flatten_goal_obs(observation)
+        assert isinstance(observation, th.Tensor)
+        return observation.float().reshape(observation.shape[0], -1)
 
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        if isinstance(observation, dict):
-            obs = flatten_goal_obs(observation)
-        else:
-            assert isinstance(observation, th.Tensor)
-            obs = observation.float().reshape(observation.shape[0], -1)
-        return self.plan(obs, deterministic=deterministic)
+        """Plan from fresh envs (no memory), as SB3's stateless interface asks."""
+        return self.plan(self._flat_obs(observation), None, deterministic=deterministic)[0]
+
+    def memory_from_state(self, state: PlannerState | None, n_envs: int) -> PlannerMemory | None:
+        """The planner memory held in SB3's ``state`` (``None``: fresh envs)."""
+        if state is None:
+            return None
+        keys = list(self.planner.initial_memory(1))
+        if not isinstance(state, tuple) or len(state) != len(keys):
+            raise ValueError(
+                f"state must be what DVPMC's predict() returned (a tuple of {len(keys)} arrays: {keys}) or None; "
+                f"got {type(state).__name__}"
+            )
+        arrays = zip(keys, state, strict=True)
+        return {key: th.as_tensor(np.asarray(value), dtype=th.float32, device=self.device) for key, value in arrays}
+
+    @staticmethod
+    def memory_to_state(memory: PlannerMemory) -> PlannerState:
+        """The planner memory as SB3's ``state``: a tuple of numpy arrays."""
+        return tuple(value.detach().cpu().numpy() for value in memory.values())
 
     def predict(
         self,
         observation: np.ndarray | dict[str, np.ndarray],
-        state: tuple[np.ndarray, ...] | None = None,
+        state: PlannerState | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+    ) -> tuple[np.ndarray, PlannerState]:
         """
-        Plan an action (see SB3's ``BasePolicy.predict``); ``episode_start`` drops the warm start of
-        the envs whose episode begins.
+        Plan an action (see SB3's ``BasePolicy.predict``).
+
+        :param observation: The observation (one, or a batch of one per env).
+        :param state: The planner memory returned by the previous call for these envs, or ``None``.
+        :param episode_start: Envs whose episode begins: their memory is dropped.
+        :param deterministic: Seeded planning: the same arguments give the same action.
+        :return: The action(s) in env units and the planner memory to pass with the next call.
         """
         values = list(observation.values()) if isinstance(observation, dict) else [observation]
         if not all(np.all(np.isfinite(np.asarray(value, dtype=np.float64))) for value in values):
             raise ValueError("predict() got a non-finite observation (NaN or inf); DVPMC plans only from finite states.")
-        if episode_start is not None:
-            starts = np.asarray(episode_start).reshape(-1)
-            if starts.any():
-                self.planner.reset(np.flatnonzero(starts).tolist(), n_envs=len(starts))
-        return super().predict(observation, state, episode_start, deterministic)
+        self.set_training_mode(False)
+        obs_tensor, vectorized_env = self.obs_to_tensor(observation)
+        obs = self._flat_obs(obs_tensor)
+        memory = self.memory_from_state(state, obs.shape[0])
+        if memory is not None and episode_start is not None:
+            memory = self.planner.forget(memory, th.as_tensor(np.asarray(episode_start).reshape(-1), dtype=th.bool))
+        with th.no_grad():
+            action, memory = self.plan(obs, memory, deterministic=deterministic)
+        actions = self.unscale_action(action.cpu().numpy().reshape((-1, *self.action_space.shape)))  # type: ignore[misc, arg-type]
+        if not vectorized_env:
+            actions = actions.squeeze(axis=0)
+        return actions, self.memory_to_state(memory)
 
 
 MlpPolicy = DVPMCPolicy

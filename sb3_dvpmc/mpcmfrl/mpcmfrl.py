@@ -22,10 +22,10 @@ from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
-from sb3_dvpmc.common.buffer_utils import buffer_transitions
+from sb3_dvpmc.common.ensemble import check_ensemble_settings
 from sb3_dvpmc.common.model_fitting import fit_transition_models
-from sb3_dvpmc.common.utils import check_finite_weights
-from sb3_dvpmc.mpcmfrl.policies import DynamicsFn, MPCMFRLPolicy, RewardFn, check_lookahead_settings
+from sb3_dvpmc.common.utils import ActingMixin, ActingSetting, check_finite_weights
+from sb3_dvpmc.mpcmfrl.policies import DynamicsFn, LookaheadSettings, MPCMFRLPolicy, RewardFn
 
 SelfMPCMFRL = TypeVar("SelfMPCMFRL", bound="MPCMFRL")
 
@@ -44,8 +44,6 @@ _BASE_PROGRESS = (
     "ep_success_buffer",
 )
 
-# The lookahead settings that can be changed on a trained model (they only affect acting).
-_ACTING = ("horizon", "n_samples", "n_elites", "sampler", "selection", "terminal_value", "lookahead", "planner_kwargs")
 
 
 class _MPCMFRLCallback(BaseCallback):
@@ -117,24 +115,25 @@ class _MPCMFRLCallback(BaseCallback):
             self.user_callback.on_training_end()
 
 
-class MPCMFRL(BaseAlgorithm):
+class MPCMFRL(ActingMixin, BaseAlgorithm):
     """
     Model Predictive Control with Model-Free RL (MPC-MFRL; Hong, Pajarinen & Peters, "Model-based
-    Lookahead Reinforcement Learning", seed 001).
+    Lookahead Reinforcement Learning", 2019, https://arxiv.org/abs/1908.06012).
 
     Training (Sec. 3.1): an SB3 on-policy learner (TRPO, the paper's choice, or PPO) trains its
     policy and value function on its own rollouts, unchanged; every real transition of those
     rollouts is appended to a capped dataset (an SB3 ``ReplayBuffer``), and after each rollout a
-    dynamics model of state differences (Eq. 1, normalised) and a reward model are fitted on it.
+    dynamics model of state differences (Eq. 1, normalised) and a reward model (and optionally a
+    termination classifier) are fitted on it, in the raw model frame.
     Exploration data always come from the base policy, never from the planner.
 
     Acting (Algorithm 1, Eqs. 5-7): see :class:`~sb3_dvpmc.mpcmfrl.policies.MPCMFRLPolicy`.
-    ``predict()`` (and so ``EvalCallback`` and ``evaluate_policy``) acts by lookahead; set
-    ``model.lookahead = False`` to act with the plain base policy (MF(S)/MF(D) in the paper).
+    ``predict()`` (and so ``EvalCallback`` and ``evaluate_policy``) acts by lookahead;
+    ``model.set_acting(lookahead=False)`` acts with the plain base policy (MF(S)/MF(D) in the paper).
     The acting settings (``horizon``, ``n_samples``, ``n_elites``, ``sampler``, ``selection``,
-    ``terminal_value``, ``lookahead``, ``planner_kwargs``) can be changed on a trained model, which is
-    how the paper's ablations (and its MPC-CEM baseline's planner, ``sampler="cem"``) are evaluated on
-    one training run.
+    ``terminal_value``, ``lookahead``, ``planner_kwargs``) change on a trained model with
+    :meth:`set_acting`, which is how the paper's ablations (and its MPC-CEM baseline's planner,
+    ``sampler="cem"``) are evaluated on one training run.
 
     :param policy: The base learner's policy (``"MlpPolicy"`` or an ``ActorCriticPolicy`` class).
     :param env: The environment to learn from (if registered in Gym, can be str).
@@ -154,6 +153,13 @@ class MPCMFRL(BaseAlgorithm):
         ``temperature``, ``noise_beta``, ...; see :mod:`sb3_dvpmc.common.planners`); its population
         is ``n_samples``, its horizon ``horizon`` and its elites ``n_elites``. Only planner samplers
         take it.
+    :param dynamics_model: ``"deterministic"`` (default) or ``"ensemble"`` (a probabilistic ensemble
+        with PETS trajectory sampling, as in DVPMC; see ``docs/dvpmc.md``).
+    :param ensemble_kwargs: Settings of ``dynamics_model="ensemble"``: ``n_members``, ``n_particles``,
+        ``propagation``, ``uncertainty_penalty``.
+    :param learn_termination: Learn a termination classifier on the ``terminated`` flags and cut
+        imagined trajectories with it (off by default, as in the paper).
+    :param termination_net_arch: Hidden layers of the termination classifier.
     :param dataset_size: Capacity of the model's dataset D, in transitions (oldest dropped first).
     :param model_gradient_steps: Adam steps per model fit (one fit after every rollout).
     :param model_batch_size: Minibatch size of model fitting.
@@ -179,6 +185,16 @@ class MPCMFRL(BaseAlgorithm):
     policy: MPCMFRLPolicy
     base: OnPolicyAlgorithm
 
+    # Acting settings: read as attributes, changed with ``set_acting(...)``.
+    horizon = ActingSetting()
+    n_samples = ActingSetting()
+    n_elites = ActingSetting()
+    sampler = ActingSetting()
+    selection = ActingSetting()
+    terminal_value = ActingSetting()
+    lookahead = ActingSetting()
+    planner_kwargs = ActingSetting()
+
     def __init__(
         self,
         policy: str | type[ActorCriticPolicy],
@@ -192,6 +208,10 @@ class MPCMFRL(BaseAlgorithm):
         terminal_value: bool = True,
         lookahead: bool = True,
         planner_kwargs: dict[str, Any] | None = None,
+        dynamics_model: str = "deterministic",
+        ensemble_kwargs: dict[str, Any] | None = None,
+        learn_termination: bool = False,
+        termination_net_arch: list[int] | None = None,
         dataset_size: int = 1_000_000,
         model_gradient_steps: int = 500,
         model_batch_size: int = 256,
@@ -211,7 +231,21 @@ class MPCMFRL(BaseAlgorithm):
     ) -> None:
         # Invalid settings fail before any environment is built or any training starts.
         base_class = self._resolve_base_algo(base_algo)
-        check_lookahead_settings(horizon, n_samples, n_elites, sampler, selection, planner_kwargs)
+        acting: dict[str, Any] = dict(
+            horizon=horizon,
+            n_samples=n_samples,
+            n_elites=n_elites,
+            sampler=sampler,
+            selection=selection,
+            terminal_value=terminal_value,
+            lookahead=lookahead,
+            planner_kwargs=dict(planner_kwargs) if isinstance(planner_kwargs, dict) else planner_kwargs,
+        )
+        self.lookahead_settings = LookaheadSettings(**acting)
+        try:
+            check_ensemble_settings(dynamics_model, ensemble_kwargs)
+        except ValueError as error:
+            raise ValueError(f"Invalid MPCMFRL parameter: {error}") from error
         self._check_base_kwargs(base_class, base_kwargs)
         for name, value in (
             ("dataset_size", dataset_size),
@@ -241,14 +275,11 @@ class MPCMFRL(BaseAlgorithm):
         self.base_policy = policy
         self.base_algo = base_class
         self.base_kwargs = dict(base_kwargs)
-        self.horizon = horizon
-        self.n_samples = n_samples
-        self.n_elites = n_elites
-        self.sampler = sampler
-        self.selection = selection
-        self.terminal_value = terminal_value
-        self.lookahead = lookahead
-        self.planner_kwargs = dict(planner_kwargs or {})
+        self._acting = acting
+        self.dynamics_model = dynamics_model
+        self.ensemble_kwargs = ensemble_kwargs
+        self.learn_termination = learn_termination
+        self.termination_net_arch = termination_net_arch
         self.dataset_size = dataset_size
         self.model_gradient_steps = model_gradient_steps
         self.model_batch_size = model_batch_size
@@ -340,21 +371,18 @@ class MPCMFRL(BaseAlgorithm):
             self.observation_space,
             self.action_space,  # type: ignore[arg-type]
             base_policy=base_policy,
-            horizon=self.horizon,
-            n_samples=self.n_samples,
-            n_elites=self.n_elites,
-            sampler=self.sampler,
-            selection=self.selection,
-            terminal_value=self.terminal_value,
-            lookahead=self.lookahead,
+            settings=self.lookahead_settings,
             gamma=self.base.gamma,
             lookahead_seed=0 if self.seed is None else int(self.seed),
+            dynamics_model=self.dynamics_model,
+            ensemble_kwargs=self.ensemble_kwargs,
             dynamics_net_arch=self.dynamics_net_arch,
             reward_net_arch=self.reward_net_arch,
+            termination_net_arch=self.termination_net_arch,
+            learn_termination=self.learn_termination,
             model_learning_rate=self.model_learning_rate,
             dynamics_fn=self.dynamics_fn,
             reward_fn=self.reward_fn,
-            planner_kwargs=self.planner_kwargs,
         ).to(self.device)
         self.replay_buffer = ReplayBuffer(
             self.dataset_size,  # SB3 splits the capacity over the envs
@@ -434,17 +462,21 @@ class MPCMFRL(BaseAlgorithm):
         :return: The logged losses.
         """
         assert self.replay_buffer is not None
-        self.policy.sync_normalization(self.get_vec_normalize_env())
-        data = buffer_transitions(self.replay_buffer)
+        policy = self.policy
+        policy.frame.sync(self.get_vec_normalize_env())
+        data = policy.frame.dataset(self.replay_buffer)
         logs = fit_transition_models(
-            self.policy.dynamics,
-            self.policy.reward_model,
-            self.policy.model_optimizer,
+            policy.dynamics,
+            policy.reward_model,
+            policy.model_optimizer,
             data,
             gradient_steps=self.model_gradient_steps,
             batch_size=self.model_batch_size,
             validation_fraction=self.validation_fraction,
+            termination_model=policy.termination_model,
         )
+        if policy.termination_model is not None and logs.get("model/n_terminal", 0) > 0:
+            policy.termination_seen.fill_(True)  # the classifier is trusted once it saw a termination
         self._n_model_fits += 1
         if getattr(self.base, "_logger", None) is not None:  # SB3 creates the logger in learn()
             for key, value in logs.items():
@@ -484,11 +516,9 @@ class MPCMFRL(BaseAlgorithm):
         return self
 
     # ----------------------------------------------------------------- acting
-    def _sync_policy(self) -> None:
-        # The policy validates the settings when it plans.
-        for name in _ACTING:
-            setattr(self.policy, name, getattr(self, name))
-        self.policy.sync_normalization(self.get_vec_normalize_env())
+    def _apply_acting(self, acting: dict[str, Any]) -> None:
+        self.lookahead_settings = LookaheadSettings(**acting)
+        self.policy.settings = self.lookahead_settings
 
     def predict(
         self,
@@ -502,7 +532,7 @@ class MPCMFRL(BaseAlgorithm):
         ``deterministic=True`` the same observation always gives the same action, also after
         ``save()``/``load()``.
         """
-        self._sync_policy()
+        self.policy.frame.sync(self.get_vec_normalize_env())
         return self.policy.predict(observation, state, episode_start, deterministic)
 
     # ------------------------------------------------------------ persistence

@@ -1,0 +1,205 @@
+"""The imagined rollout: action sequences rolled through a learned model and scored.
+
+One implementation serves every caller: the planners' scores (DVPMC, MPCMFRL's planner samplers),
+MPCMFRL's policy-guided lookahead, the policy prior's proposals and the model diagnostic. Everything
+is in the model frame (:class:`~sb3_dvpmc.common.frame.ModelFrame`) with actions scaled to ``[-1, 1]``,
+and all sequences of all envs (and all their particles) are one batch: one model call per step.
+"""
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch as th
+
+from sb3_dvpmc.common.models import DynamicsFn, DynamicsModel
+
+#: ``fn(obs, scaled_action, next_obs) -> (batch,)`` on model-frame observations and actions in ``[-1, 1]``.
+TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+#: ``fn(step, states) -> scaled actions (rows, action_dim)``: the action source of a policy-guided rollout.
+PolicyFn = Callable[[int, th.Tensor], th.Tensor]
+
+OBJECTIVES = ("value", "reward_value")
+
+
+@dataclass
+class Imagined:
+    """
+    The result of an imagined rollout of ``n_sequences`` action sequences from each of ``n_envs`` states.
+
+    :param actions: The action sequences, ``(n_envs, n_sequences, horizon, action_dim)``, in ``[-1, 1]``.
+    :param scores: Their scores ``(n_envs, n_sequences)`` (``None`` when not scored).
+    :param states: The imagined states ``(n_envs, n_sequences, horizon + 1, obs_dim)`` (with
+        ``keep_states=True``; the mean over particles), else ``None``.
+    """
+
+    actions: th.Tensor
+    scores: th.Tensor | None = None
+    states: th.Tensor | None = None
+
+
+class ImaginedRollout:
+    """
+    Imagines trajectories through a one-step model and scores them.
+
+    With :math:`\\hat s_0 = s`, :math:`\\hat s_{t+1} = \\hat f(\\hat s_t, u_t)` and the probability of
+    still being alive :math:`c_0 = 1`, :math:`c_{t+1} = c_t (1 - \\hat p_{t+1})`, where
+    :math:`\\hat p_{t+1}` is the predicted probability that reaching :math:`\\hat s_{t+1}` terminates:
+
+    * ``"value"`` (Antonyshyn & Givigi, "Deep Model-Based Reinforcement Learning for Predictive
+      Control of Robotic Systems with Dense and Sparse Rewards", J Intell Robot Syst 2024,
+      Algorithm 1 line 11, the CEM objective built from the value model alone):
+      :math:`J = \\sum_{t=1}^{H} \\gamma^{t-1} c_t \\hat V(\\hat s_t)`; without a termination signal
+      :math:`c_t = 1`, the paper's objective exactly.
+    * ``"reward_value"``: :math:`J = \\sum_{t=0}^{H-1} \\gamma^{t} c_t \\hat r_t + \\gamma^H c_H \\hat V(\\hat s_H)`,
+      the discounted predicted return with the value of the last state as terminal value (Hong,
+      Pajarinen & Peters, "Model-based Lookahead Reinforcement Learning", 2019,
+      https://arxiv.org/abs/1908.06012, Eq. 6), cut at predicted terminations; without ``value_fn``
+      the terminal value is 0.
+
+    With a model of :math:`P` = ``dynamics.n_particles`` > 1 particles (a probabilistic ensemble
+    with PETS trajectory sampling) every action sequence is imagined by :math:`P` particles, each
+    with its own survival and return :math:`J_p`, and the sequence scores
+    :math:`\\bar J - \\lambda \\operatorname{std}_p(J_p)` with :math:`\\lambda` =
+    ``dynamics.uncertainty_penalty`` (the population standard deviation, so :math:`\\lambda` is
+    unitless: the penalty is in units of return). Rows are ordered env-major, then sequence, then particle.
+
+    :param dynamics: The learned dynamics model.
+    :param value_fn: ``obs -> value`` on model-frame observations, in the units of the rewards, or ``None``.
+    :param reward_fn: ``(obs, scaled_action, next_obs) -> reward``; required for ``"reward_value"``.
+    :param termination_fn: ``(obs, scaled_action, next_obs) -> probability of termination``, or ``None``.
+    :param objective: ``"value"`` or ``"reward_value"``.
+    :param gamma: Discount factor.
+    :param dynamics_fn: A known ``(obs, scaled_action) -> next_obs`` that replaces the learned model
+        (no particles), or ``None``.
+    :param generator: Generator of the model's sampling noise (``None``: torch's global one), unless
+        a call passes its own.
+    """
+
+    def __init__(
+        self,
+        dynamics: DynamicsModel,
+        value_fn: Callable[[th.Tensor], th.Tensor] | None,
+        reward_fn: TransitionFn | None,
+        termination_fn: TransitionFn | None,
+        objective: str,
+        gamma: float,
+        dynamics_fn: DynamicsFn | None = None,
+        generator: th.Generator | None = None,
+    ) -> None:
+        if objective not in OBJECTIVES:
+            raise ValueError(f"Unknown objective={objective!r}; supported objectives: {list(OBJECTIVES)}")
+        self.dynamics = dynamics
+        self.value_fn = value_fn
+        self.reward_fn = reward_fn
+        self.termination_fn = termination_fn
+        self.objective = objective
+        self.gamma = gamma
+        self.dynamics_fn = dynamics_fn
+        self.generator = generator
+
+    @property
+    def n_particles(self) -> int:
+        return 1 if self.dynamics_fn is not None else self.dynamics.n_particles
+
+    def score(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """
+        The planners' score function (:data:`~sb3_dvpmc.common.planners.ScoreFn`).
+
+        :param obs: ``(n_envs, obs_dim)``.
+        :param actions: ``(n_envs, population, horizon, action_dim)``.
+        :return: ``(n_envs, population)``.
+        """
+        scores = self(obs, actions=actions).scores
+        assert scores is not None
+        return scores
+
+    def __call__(
+        self,
+        obs: th.Tensor,
+        actions: th.Tensor | None = None,
+        policy: PolicyFn | None = None,
+        n_sequences: int = 1,
+        horizon: int = 1,
+        generator: th.Generator | None = None,
+        score: bool = True,
+        particles: bool = True,
+        keep_states: bool = False,
+    ) -> Imagined:
+        """
+        Roll action sequences from every observation and score them.
+
+        :param obs: Start states ``(n_envs, obs_dim)`` (model frame).
+        :param actions: A fixed action source: sequences ``(n_envs, n_sequences, horizon, action_dim)``.
+        :param policy: Or a policy source ``fn(step, states) -> actions``, called once per step on the
+            ``(n_envs * n_sequences, obs_dim)`` states of the sequences (the mean over their particles).
+        :param n_sequences: Sequences per env of a policy source.
+        :param horizon: Steps of a policy source.
+        :param generator: Generator of the model's sampling noise (``None``: the rollout's).
+        :param score: Compute the scores (``False``: only actions and states, e.g. for proposals).
+        :param particles: Imagine each sequence with the model's particles; ``False`` moves one
+            trajectory per sequence by the model's deterministic prediction.
+        :param keep_states: Return the imagined states.
+        """
+        if (actions is None) == (policy is None):
+            raise ValueError("An imagined rollout needs exactly one action source: actions= or policy=")
+        if score and self.objective == "reward_value" and self.reward_fn is None:
+            raise ValueError("objective='reward_value' needs a reward function or a learned reward model")
+        if score and self.objective == "value" and self.value_fn is None:
+            raise ValueError("objective='value' needs a value function")
+        n_envs, obs_dim = obs.shape
+        if actions is not None:
+            n_sequences, horizon = actions.shape[1], actions.shape[2]
+        n_particles = self.n_particles if particles else 1
+        rows = n_envs * n_sequences * n_particles
+        state = obs.reshape(n_envs, 1, 1, obs_dim).expand(n_envs, n_sequences, n_particles, obs_dim).reshape(rows, obs_dim)
+        if self.dynamics_fn is not None:
+            step_fn: DynamicsFn = self.dynamics_fn
+        elif particles:
+            step_fn = self.dynamics.propagator(rows, self.generator if generator is None else generator)
+        else:
+            step_fn = self.dynamics
+        alive = th.ones(rows, device=obs.device)
+        returns = th.zeros(rows, device=obs.device)
+        discount = 1.0
+        taken, states = [], [obs.reshape(n_envs, 1, obs_dim).expand(n_envs, n_sequences, obs_dim)] if keep_states else []
+        for t in range(horizon):
+            if actions is not None:
+                action = actions[:, :, t]  # (n_envs, n_sequences, action_dim)
+            else:
+                assert policy is not None
+                mean_state = state.reshape(n_envs * n_sequences, n_particles, obs_dim).mean(dim=1)
+                action = policy(t, mean_state).reshape(n_envs, n_sequences, -1)
+            taken.append(action)
+            row_action = action.unsqueeze(2).expand(n_envs, n_sequences, n_particles, action.shape[-1]).reshape(rows, -1)
+            next_state = step_fn(state, row_action)
+            if score and self.objective == "reward_value":
+                assert self.reward_fn is not None
+                returns = returns + discount * alive * self.reward_fn(state, row_action, next_state)
+            if score and self.termination_fn is not None:
+                alive = alive * (1.0 - self.termination_fn(state, row_action, next_state).float().clamp(0.0, 1.0))
+            if score and self.objective == "value":
+                assert self.value_fn is not None
+                returns = returns + discount * alive * self.value_fn(next_state)
+            discount *= self.gamma
+            state = next_state
+            if keep_states:
+                states.append(state.reshape(n_envs, n_sequences, n_particles, obs_dim).mean(dim=2))
+        result = Imagined(th.stack(taken, dim=2) if actions is None else actions)
+        if keep_states:
+            result.states = th.stack(states, dim=2)
+        if not score:
+            return result
+        if self.objective == "reward_value" and self.value_fn is not None:
+            returns = returns + discount * alive * self.value_fn(state)
+        result.scores = self._aggregate(returns.reshape(n_envs, n_sequences, n_particles), particles)
+        return result
+
+    def _aggregate(self, returns: th.Tensor, particles: bool) -> th.Tensor:
+        # Mean over particles minus lambda times their standard deviation.
+        penalty = self.dynamics.uncertainty_penalty if particles and self.dynamics_fn is None else 0.0
+        if returns.shape[-1] == 1 and penalty == 0.0:
+            return returns[..., 0]
+        mean = returns.mean(dim=-1)
+        if penalty == 0.0:
+            return mean
+        return mean - penalty * returns.std(dim=-1, correction=0)
