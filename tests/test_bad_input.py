@@ -9,7 +9,7 @@ from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_dvpmc import DVPMC
 
-from .helpers import ToyEnv, tiny_kwargs
+from .helpers import ToyEnv, tiny_dvpmc_kwargs
 
 BOX_OBS = spaces.Box(-1.0, 1.0, (3,), np.float32)
 BOX_ACT = spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -108,7 +108,7 @@ def test_invalid_planner_setting_is_rejected():
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_predict_rejects_non_finite_observations(bad):
-    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), **tiny_kwargs())
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), **tiny_dvpmc_kwargs())
     obs = np.zeros(3, np.float32)
     assert model.predict(obs)[0].shape == (2,)
     obs[1] = bad
@@ -120,7 +120,7 @@ def test_predict_rejects_non_finite_observations(bad):
 
 @pytest.mark.parametrize("step", [5, 70])  # during the random warm-up and while planning
 def test_learn_rejects_nan_reward(step):
-    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, nan_reward_at=step), **tiny_kwargs())
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, nan_reward_at=step), **tiny_dvpmc_kwargs())
     with pytest.raises(ValueError, match="non-finite reward"):
         model.learn(100)
     assert model.replay_buffer.size() == step - 1  # nothing non-finite entered the buffer
@@ -129,7 +129,7 @@ def test_learn_rejects_nan_reward(step):
 
 @pytest.mark.parametrize("step", [5, 70])
 def test_learn_rejects_nan_observation(step):
-    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, nan_obs_at=step), **tiny_kwargs())
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, nan_obs_at=step), **tiny_dvpmc_kwargs())
     with pytest.raises(ValueError, match="non-finite observation"):
         model.learn(100)
     assert model.replay_buffer.size() == step - 1
@@ -139,13 +139,13 @@ def test_learn_rejects_nan_observation(step):
 def test_learn_rejects_nan_terminal_observation():
     # The NaN arrives with the last step of an episode: the VecEnv resets, so it is only in the
     # terminal observation of the info dict.
-    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, episode_length=10, nan_obs_at=10), **tiny_kwargs())
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, episode_length=10, nan_obs_at=10), **tiny_dvpmc_kwargs())
     with pytest.raises(ValueError, match="non-finite terminal observation"):
         model.learn(30)
 
 
 def test_save_refuses_nan_weights(tmp_path):
-    model = DVPMC("MlpPolicy", gym.make("Pendulum-v1"), **tiny_kwargs())
+    model = DVPMC("MlpPolicy", gym.make("Pendulum-v1"), **tiny_dvpmc_kwargs())
     model.save(tmp_path / "ok.zip")
     assert (tmp_path / "ok.zip").exists()
     with th.no_grad():
@@ -157,7 +157,7 @@ def test_save_refuses_nan_weights(tmp_path):
 
 
 def test_save_refuses_inf_in_normaliser(tmp_path):
-    model = DVPMC("MlpPolicy", gym.make("Pendulum-v1"), **tiny_kwargs())
+    model = DVPMC("MlpPolicy", gym.make("Pendulum-v1"), **tiny_dvpmc_kwargs())
     model.policy.value_target.net[-1].bias.data.fill_(float("inf"))
     with pytest.raises(ValueError, match="value_target"):
         model.save(tmp_path / "bad.zip")

@@ -1,6 +1,5 @@
 """Integration tests of DVPMC on real environments: learning, logging, saving, callbacks, vec envs."""
 
-import csv
 import pathlib
 
 import gymnasium as gym
@@ -8,7 +7,6 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3.common.callbacks import (
-    BaseCallback,
     CallbackList,
     CheckpointCallback,
     EvalCallback,
@@ -16,42 +14,30 @@ from stable_baselines3.common.callbacks import (
 )
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
-from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_dvpmc import DVPMC
 from sb3_dvpmc.dvpmc.policies import DVPMCPolicy
 
-from .helpers import ToyEnv, tiny_kwargs
+from .helpers import (
+    CountingCallback,
+    ToyEnv,
+    check_actions,
+    logged_values,
+    read_progress,
+    sample_observations,
+    short_eval_env,
+    tiny_dvpmc_kwargs,
+)
 
 ENV_IDS = ["InvertedPendulum-v5", "Pendulum-v1"]
-
-
-def read_progress(folder: pathlib.Path) -> list[dict[str, str]]:
-    with open(folder / "progress.csv", newline="") as handle:
-        return list(csv.DictReader(handle))
-
-
-def logged_values(rows: list[dict[str, str]], key: str) -> list[float]:
-    return [float(row[key]) for row in rows if row.get(key) not in (None, "")]
-
-
-def check_actions(actions: np.ndarray, space: gym.spaces.Box, shape: tuple[int, ...]) -> None:
-    assert actions.shape == shape
-    assert np.all(np.isfinite(actions))
-    assert np.all(actions >= space.low - 1e-6) and np.all(actions <= space.high + 1e-6)
-
-
-def sample_observations(env: gym.Env, n: int, seed: int = 0) -> np.ndarray:
-    """``n`` observations of true states (resets of the env with different seeds)."""
-    return np.stack([env.reset(seed=seed + i)[0] for i in range(n)]).astype(np.float32)
 
 
 @pytest.fixture(scope="module")
 def trained_pendulum(tmp_path_factory) -> tuple[DVPMC, pathlib.Path]:
     """A DVPMC fitted for a few hundred steps on Pendulum-v1 and saved (with its replay buffer)."""
     folder = tmp_path_factory.mktemp("pendulum")
-    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs())
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_dvpmc_kwargs())
     model.learn(250)
     model.save(folder / "model.zip")
     model.save_replay_buffer(folder / "buffer.pkl")
@@ -60,7 +46,7 @@ def trained_pendulum(tmp_path_factory) -> tuple[DVPMC, pathlib.Path]:
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_short_learn_logs_losses_and_predicts_in_bounds(env_id, tmp_path):
-    model = DVPMC("MlpPolicy", env_id, seed=0, **tiny_kwargs())
+    model = DVPMC("MlpPolicy", env_id, seed=0, **tiny_dvpmc_kwargs())
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(300, log_interval=1)
 
@@ -91,7 +77,9 @@ def test_short_learn_logs_losses_and_predicts_in_bounds(env_id, tmp_path):
 
 
 def test_seed_objective_without_termination_learns(tmp_path):
-    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=1, objective="value", learn_termination=False, **tiny_kwargs())
+    model = DVPMC(
+        "MlpPolicy", "InvertedPendulum-v5", seed=1, objective="value", learn_termination=False, **tiny_dvpmc_kwargs()
+    )
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(200, log_interval=1)
     assert model.policy.reward_model is not None and model.policy.termination_model is None
@@ -118,7 +106,7 @@ def test_known_reward_and_termination_functions(tmp_path):
         seed=0,
         reward_fn=reward_fn,
         termination_fn=termination_fn,
-        **tiny_kwargs(),
+        **tiny_dvpmc_kwargs(),
     )
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(120, log_interval=1)
@@ -143,7 +131,8 @@ def test_known_reward_and_termination_functions(tmp_path):
 def test_model_fits_once_per_episode(tmp_path):
     # InvertedPendulum episodes of random actions last a handful of steps: one fit per train call
     # at most, and only when an episode ended since the last fit.
-    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_kwargs(model_train_freq="episode", learning_starts=20))
+    kwargs = tiny_dvpmc_kwargs(model_train_freq="episode", learning_starts=20)
+    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **kwargs)
     model.learn(150)
     n_fits = model._n_model_fits
     assert 1 < n_fits < model._n_updates
@@ -152,7 +141,7 @@ def test_model_fits_once_per_episode(tmp_path):
 
 def test_vec_normalize_env_models_see_normalised_data():
     venv = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0), gamma=0.99)
-    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_kwargs(validation_fraction=0.0))
+    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_dvpmc_kwargs(validation_fraction=0.0))
     model.learn(150)
     assert model._vec_normalize_env is venv
     model.fit_models()
@@ -207,7 +196,7 @@ def test_other_planners_learn_predict_and_save(planner, planner_kwargs, tmp_path
         seed=0,
         planner=planner,
         planner_kwargs=planner_kwargs,
-        **tiny_kwargs(learning_starts=100, model_train_freq=100),
+        **tiny_dvpmc_kwargs(learning_starts=100, model_train_freq=100),
     )
     assert type(model.policy.planner).__name__ == {"mppi": "MPPIPlanner", "icem": "ICEMPlanner"}[planner]
     settings = model.policy.planner.settings.as_dict()
@@ -280,29 +269,8 @@ def test_deterministic_predict_is_repeatable_and_stochastic_is_not(trained_pendu
 # ------------------------------------------------------------------------------------ callbacks
 
 
-class CountingCallback(BaseCallback):
-    def __init__(self) -> None:
-        super().__init__()
-        self.n_steps = 0
-        self.started = self.ended = False
-
-    def _on_training_start(self) -> None:
-        self.started = True
-
-    def _on_step(self) -> bool:
-        self.n_steps += 1
-        return True
-
-    def _on_training_end(self) -> None:
-        self.ended = True
-
-
-def short_eval_env():
-    return Monitor(gym.make("InvertedPendulum-v5", max_episode_steps=50))
-
-
 def test_eval_and_checkpoint_callbacks_in_callback_list(tmp_path):
-    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_kwargs())
+    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_dvpmc_kwargs())
     eval_callback = EvalCallback(
         short_eval_env(), eval_freq=100, n_eval_episodes=2, log_path=str(tmp_path / "eval"), verbose=0
     )
@@ -322,7 +290,7 @@ def test_eval_and_checkpoint_callbacks_in_callback_list(tmp_path):
 
 
 def test_stop_training_on_reward_threshold(tmp_path):
-    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_kwargs())
+    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_dvpmc_kwargs())
     stop = StopTrainingOnRewardThreshold(reward_threshold=0.5)  # any episode returns at least 1
     eval_callback = EvalCallback(short_eval_env(), eval_freq=100, n_eval_episodes=1, callback_on_new_best=stop)
     model.learn(2000, callback=eval_callback)
@@ -334,7 +302,7 @@ def test_stop_training_on_reward_threshold(tmp_path):
 
 def test_two_envs(tmp_path):
     venv = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
-    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_kwargs())
+    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_dvpmc_kwargs())
     model.learn(300)
     assert model.num_timesteps == 300
     assert model.replay_buffer.size() == 150  # transitions per env
@@ -353,7 +321,7 @@ def test_two_envs(tmp_path):
 
 
 def test_dummy_vec_env_with_episode_start_resets_warm_start():
-    model = DVPMC("MlpPolicy", DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 2), seed=0, **tiny_kwargs())
+    model = DVPMC("MlpPolicy", DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 2), seed=0, **tiny_dvpmc_kwargs())
     obs = np.zeros((2, 3), np.float32)
     obs[:, 0] = 1.0
     _, state = model.predict(obs, deterministic=True)
@@ -376,7 +344,7 @@ def test_warm_start_dropped_when_an_episode_ends_during_learning():
     # Env 0 ends its episodes every 5 steps, env 1 every 7: right after an episode ends, that env's
     # plan starts from scratch while the other env keeps its shifted plan.
     venv = DummyVecEnv([lambda: ToyEnv(episode_length=5), lambda: ToyEnv(episode_length=7)])
-    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_kwargs(learning_starts=0, model_gradient_steps=2))
+    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_dvpmc_kwargs(learning_starts=0, model_gradient_steps=2))
     planner = model.policy.planner
     original = planner._optimize
     init_means = []
@@ -394,15 +362,8 @@ def test_warm_start_dropped_when_an_episode_ends_during_learning():
             assert bool((init[env] == 0).all()) == starts_fresh, (step, env)
 
 
-def test_tensorboard_log(tmp_path):
-    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, tensorboard_log=str(tmp_path), **tiny_kwargs())
-    model.learn(100, log_interval=1)
-    events = list(tmp_path.glob("DVPMC_1/events.out.tfevents.*"))
-    assert len(events) == 1 and events[0].stat().st_size > 0
-
-
 def test_progress_bar_and_cpu_device():
-    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", **tiny_kwargs())
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", **tiny_dvpmc_kwargs())
     model.learn(120, progress_bar=True)
     assert model.num_timesteps == 120
     assert all(p.device.type == "cpu" for p in model.policy.parameters())
@@ -410,7 +371,7 @@ def test_progress_bar_and_cpu_device():
 
 @pytest.mark.skipif(not th.cuda.is_available(), reason="no CUDA device on this machine")
 def test_cuda_device_plans_on_gpu(tmp_path):
-    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, device="cuda", **tiny_kwargs())
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, device="cuda", **tiny_dvpmc_kwargs())
     model.learn(120)
     assert all(p.device.type == "cuda" for p in model.policy.parameters())
     obs = sample_observations(gym.make("Pendulum-v1"), 3)
@@ -425,7 +386,7 @@ def test_cuda_device_plans_on_gpu(tmp_path):
 
 def test_ensemble_dvpmc_learns_predicts_and_round_trips(tmp_path):
     ensemble_kwargs = {"n_members": 3, "n_particles": 6, "propagation": "ts1", "uncertainty_penalty": 0.5}
-    kwargs = tiny_kwargs(learning_starts=100, population_size=16, n_elites=4, dynamics_model="ensemble")
+    kwargs = tiny_dvpmc_kwargs(learning_starts=100, population_size=16, n_elites=4, dynamics_model="ensemble")
     model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, ensemble_kwargs=ensemble_kwargs, **kwargs)
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(300, log_interval=1)

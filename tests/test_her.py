@@ -14,8 +14,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 from sb3_dvpmc import DVPMC
 from sb3_dvpmc.common.goals import GoalReward, flatten_goal_obs
 
-from .helpers import PointGoalEnv, tiny_kwargs
-from .test_dvpmc import logged_values, read_progress
+from .helpers import PointGoalEnv, logged_values, read_progress, tiny_dvpmc_kwargs
 
 HER_KWARGS = {
     "buffer_size": 10_000,  # HerReplayBuffer allocates an info dict per slot: keep saving and loading fast
@@ -28,7 +27,7 @@ POINT_KWARGS = {"horizon": 5, "population_size": 64, "n_elites": 8}
 
 def point_model(n_envs: int = 1, seed: int = 0, **overrides) -> DVPMC:
     env = make_vec_env(PointGoalEnv, n_envs=n_envs, seed=seed)
-    return DVPMC("MultiInputPolicy", env, seed=seed, **HER_KWARGS, **tiny_kwargs(**POINT_KWARGS, **overrides))
+    return DVPMC("MultiInputPolicy", env, seed=seed, **HER_KWARGS, **tiny_dvpmc_kwargs(**POINT_KWARGS, **overrides))
 
 
 def success_rate(model: DVPMC, n_episodes: int = 20, seed: int = 100) -> float:
@@ -57,7 +56,7 @@ def test_goal_flag_is_detected_from_space_and_buffer(trained_point):
     policy = trained_point.policy
     assert policy.goal_based and policy.reward_model is None and isinstance(policy.goal_reward, GoalReward)
     assert isinstance(trained_point.replay_buffer, HerReplayBuffer)
-    assert not DVPMC("MlpPolicy", "Pendulum-v1", **tiny_kwargs()).policy.goal_based
+    assert not DVPMC("MlpPolicy", "Pendulum-v1", **tiny_dvpmc_kwargs()).policy.goal_based
 
 
 def test_dvpmc_her_reaches_point_goals(trained_point):
@@ -98,7 +97,7 @@ def test_planner_scores_all_samples_with_one_compute_reward_call_per_step():
     obs = model.env.reset()
     model.predict(obs, deterministic=True)
     # One call per horizon step and CEM iteration, on the first env, for 3 envs x 64 samples at once.
-    assert envs[0].n_compute_reward_calls == POINT_KWARGS["horizon"] * tiny_kwargs()["n_iterations"]
+    assert envs[0].n_compute_reward_calls == POINT_KWARGS["horizon"] * tiny_dvpmc_kwargs()["n_iterations"]
     assert set(envs[0].compute_reward_batch_sizes) == {3 * POINT_KWARGS["population_size"]}
     assert envs[1].n_compute_reward_calls == envs[2].n_compute_reward_calls == 0
 
@@ -127,7 +126,7 @@ def test_goal_reward_undoes_vecnormalize():
 def test_two_envs_vecnormalize_eval_callback_and_success_logging(tmp_path):
     env = VecNormalize(make_vec_env(PointGoalEnv, n_envs=2, seed=0), gamma=0.99)
     eval_env = VecNormalize(make_vec_env(PointGoalEnv, n_envs=1, seed=7), training=False, norm_reward=False)
-    model = DVPMC("MultiInputPolicy", env, seed=0, **HER_KWARGS, **tiny_kwargs(**POINT_KWARGS))
+    model = DVPMC("MultiInputPolicy", env, seed=0, **HER_KWARGS, **tiny_dvpmc_kwargs(**POINT_KWARGS))
     model.set_logger(configure(str(tmp_path), ["csv"]))
     callback = EvalCallback(eval_env, eval_freq=100, n_eval_episodes=4, log_path=str(tmp_path), verbose=0)
     model.learn(400, callback=callback, log_interval=1)
@@ -174,7 +173,7 @@ def test_save_load_model_and_her_buffer(tmp_path):
 def test_fetch_reach_smoke(tmp_path):
     gymnasium_robotics = pytest.importorskip("gymnasium_robotics")
     gym.register_envs(gymnasium_robotics)
-    kwargs = tiny_kwargs(learning_starts=100, model_train_freq=100)
+    kwargs = tiny_dvpmc_kwargs(learning_starts=100, model_train_freq=100)
     model = DVPMC("MultiInputPolicy", "FetchReach-v4", seed=0, **HER_KWARGS, **kwargs)
     model.learn(200)
     assert model.policy.goal_based and model.replay_buffer.size() == 200

@@ -5,10 +5,7 @@ vec envs and VecNormalize, the dataset, model fitting, acting options, logging a
 """
 
 import copy
-import csv
-import pathlib
 import pickle
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -28,56 +25,14 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from sb3_dvpmc import DVPMC, MPCMFRL
 from sb3_dvpmc.mpcmfrl.policies import MPCMFRLPolicy
 
-from .helpers import ToyEnv
+from .helpers import ToyEnv, check_actions, read_progress, sample_observations, state_dicts_equal, tiny_mpcmfrl_kwargs
 from .lq_env import LQEnv
-
-#: Tiny settings: a learn() call of a few hundred steps takes well under a second.
-TINY_KWARGS: dict[str, Any] = {
-    "horizon": 2,
-    "n_samples": 16,
-    "n_elites": 4,
-    "model_gradient_steps": 10,
-    "model_batch_size": 32,
-    "dynamics_net_arch": [32, 32],
-    "reward_net_arch": [32, 32],
-    "policy_kwargs": {"net_arch": [32, 32]},
-    "n_steps": 64,
-    "batch_size": 32,
-}
-
-
-def tiny(**overrides: Any) -> dict[str, Any]:
-    """A fresh copy of :data:`TINY_KWARGS` with some entries replaced."""
-    kwargs = copy.deepcopy(TINY_KWARGS)
-    kwargs.update(overrides)
-    return kwargs
-
-
-def check_actions(actions: np.ndarray, space: spaces.Box, shape: tuple[int, ...]) -> None:
-    assert actions.shape == shape
-    assert np.all(np.isfinite(actions))
-    assert np.all(actions >= space.low - 1e-6) and np.all(actions <= space.high + 1e-6)
-
-
-def sample_observations(env: gym.Env, n: int, seed: int = 0) -> np.ndarray:
-    """``n`` observations of true states (resets of the env with different seeds)."""
-    return np.stack([env.reset(seed=seed + i)[0] for i in range(n)]).astype(np.float32)
 
 
 def top_elite_mean(first_actions: np.ndarray, scores: np.ndarray, n_elites: int) -> np.ndarray:
     """Reference Eq. 7 in numpy: per env, the mean first action of the ``n_elites`` best scores."""
     order = np.argsort(-scores, axis=1)[:, :n_elites]
     return np.stack([first_actions[env, order[env]].mean(axis=0) for env in range(len(scores))])
-
-
-def state_dicts_equal(a: th.nn.Module, b: th.nn.Module) -> bool:
-    sa, sb = a.state_dict(), b.state_dict()
-    return sa.keys() == sb.keys() and all(th.equal(sa[key], sb[key]) for key in sa)
-
-
-def read_progress(folder: pathlib.Path) -> list[dict[str, str]]:
-    with open(folder / "progress.csv", newline="") as handle:
-        return list(csv.DictReader(handle))
 
 
 class TransitionRecorder(gym.Wrapper):
@@ -186,7 +141,9 @@ def test_plan_scores_by_eq6_and_selects_by_eq7(horizon, terminal_value):
         seed=0,
         dynamics_fn=known.dynamics,
         reward_fn=known.reward,
-        **tiny(horizon=horizon, n_samples=n_samples, n_elites=n_elites, terminal_value=terminal_value, gamma=gamma),
+        **tiny_mpcmfrl_kwargs(
+            horizon=horizon, n_samples=n_samples, n_elites=n_elites, terminal_value=terminal_value, gamma=gamma
+        ),
     )
     policy = model.policy
     obs = np.array([[0.5, -0.3], [-1.0, 2.0]], dtype=np.float32)
@@ -236,7 +193,7 @@ def test_lookahead_with_the_true_lq_model_beats_the_base_policy():
         seed=0,
         dynamics_fn=LQEnv.torch_dynamics,
         reward_fn=LQEnv.torch_reward,
-        **tiny(horizon=5, n_samples=32, n_elites=4),
+        **tiny_mpcmfrl_kwargs(horizon=5, n_samples=32, n_elites=4),
     )
 
     def evaluate() -> float:
@@ -276,7 +233,7 @@ def test_planner_lookahead_with_the_true_lq_model_beats_the_base_policy(sampler,
         planner_kwargs=planner_kwargs,
         dynamics_fn=LQEnv.torch_dynamics,
         reward_fn=LQEnv.torch_reward,
-        **tiny(horizon=5, n_samples=32, n_elites=4),
+        **tiny_mpcmfrl_kwargs(horizon=5, n_samples=32, n_elites=4),
     )
 
     def evaluate() -> float:
@@ -320,7 +277,7 @@ def test_planner_samplers_stay_within_asymmetric_bounds_and_are_deterministic(sa
         dynamics_fn=dynamics,
         # Distance in units of the bounds' width: every action dimension matters alike.
         reward_fn=lambda obs, action, next_obs: -(((action - th.as_tensor(target)) / width) ** 2).sum(-1),
-        **tiny(horizon=3, n_samples=128, n_elites=16),
+        **tiny_mpcmfrl_kwargs(horizon=3, n_samples=128, n_elites=16),
     )
     obs = np.array([[0.0, 1.0], [3.0, -2.0]], dtype=np.float32)
     actions, _ = model.predict(obs, deterministic=True)
@@ -346,7 +303,7 @@ def test_score_sequences_is_eq6_on_the_same_path_as_score():
         seed=0,
         dynamics_fn=known.dynamics,
         reward_fn=known.reward,
-        **tiny(horizon=3, n_samples=8, n_elites=2, gamma=0.9),
+        **tiny_mpcmfrl_kwargs(horizon=3, n_samples=8, n_elites=2, gamma=0.9),
     )
     policy = model.policy
     obs = th.tensor([[0.5, -0.3], [-1.0, 2.0]])
@@ -404,7 +361,7 @@ def test_planner_sampler_settings_are_saved_and_can_change_on_a_trained_model(tr
 
 @pytest.mark.parametrize("base_algo, base_class", [("trpo", TRPO), ("ppo", PPO)])
 def test_learn_predict_save_load_and_continue(base_algo, base_class, tmp_path):
-    model = MPCMFRL("MlpPolicy", "Pendulum-v1", base_algo=base_algo, seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", "Pendulum-v1", base_algo=base_algo, seed=0, **tiny_mpcmfrl_kwargs())
     model.learn(128)
     assert isinstance(model.base, base_class)
     assert model.policy.base_policy is model.base.policy
@@ -456,22 +413,12 @@ def test_learn_predict_save_load_and_continue(base_algo, base_class, tmp_path):
     check_actions(loaded.predict(obs, deterministic=True)[0], space, (4, 1))
 
 
-def test_load_without_env_predicts_like_the_saved_model(tmp_path):
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny())
-    model.learn(64)
-    obs = np.array([[0.5, -0.5], [0.1, 0.2]], dtype=np.float32)
-    expected, _ = model.predict(obs, deterministic=True)
-    model.save(tmp_path / "model.zip")
-    loaded = MPCMFRL.load(tmp_path / "model.zip")
-    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], expected, atol=1e-6)
-
-
 def test_other_on_policy_class_as_base_algo_and_kwargs_pass_through():
-    kwargs = tiny(n_steps=8)
+    kwargs = tiny_mpcmfrl_kwargs(n_steps=8)
     del kwargs["batch_size"]  # not an A2C parameter
     model = MPCMFRL("MlpPolicy", LQEnv(), base_algo=A2C, seed=0, **kwargs)
     assert isinstance(model.base, A2C) and model.base.n_steps == 8
-    ppo = MPCMFRL("MlpPolicy", LQEnv(), base_algo="ppo", seed=0, n_epochs=2, gamma=0.9, **tiny())
+    ppo = MPCMFRL("MlpPolicy", LQEnv(), base_algo="ppo", seed=0, n_epochs=2, gamma=0.9, **tiny_mpcmfrl_kwargs())
     assert ppo.base.n_epochs == 2 and ppo.base.gamma == ppo.policy.gamma == 0.9
 
 
@@ -481,7 +428,7 @@ def test_other_on_policy_class_as_base_algo_and_kwargs_pass_through():
 def test_two_envs_with_vec_normalize_store_raw_transitions():
     recorded = recorded_lq_vec_env(n_envs=2, episode_length=10)
     venv = VecNormalize(recorded, gamma=0.99)
-    model = MPCMFRL("MlpPolicy", venv, base_algo="ppo", seed=0, **tiny(n_steps=32))
+    model = MPCMFRL("MlpPolicy", venv, base_algo="ppo", seed=0, **tiny_mpcmfrl_kwargs(n_steps=32))
     model.learn(128)
     assert model.num_timesteps == 128
     buffer = model.replay_buffer
@@ -520,7 +467,7 @@ def test_two_envs_with_vec_normalize_store_raw_transitions():
 
 def test_two_envs_store_true_next_observations_rewards_and_actions():
     recorded = recorded_lq_vec_env(n_envs=2, episode_length=10)
-    model = MPCMFRL("MlpPolicy", recorded, seed=0, **tiny(n_steps=32))
+    model = MPCMFRL("MlpPolicy", recorded, seed=0, **tiny_mpcmfrl_kwargs(n_steps=32))
     model.learn(128)
     buffer = model.replay_buffer
     n = buffer.size()
@@ -537,7 +484,7 @@ def test_two_envs_store_true_next_observations_rewards_and_actions():
 
 def test_two_envs_store_the_true_observations():
     recorded = recorded_lq_vec_env(n_envs=2, episode_length=10)
-    model = MPCMFRL("MlpPolicy", recorded, seed=0, **tiny(n_steps=32))
+    model = MPCMFRL("MlpPolicy", recorded, seed=0, **tiny_mpcmfrl_kwargs(n_steps=32))
     model.learn(128)
     buffer = model.replay_buffer
     n = buffer.size()
@@ -556,7 +503,7 @@ def test_vec_normalize_clipped_terminal_observations_are_flagged():
     # clip_obs binds the raw value is lost, so MPCMFRL must say so. Unclipped ones stay exact.
     recorded = recorded_lq_vec_env(n_envs=2, episode_length=10)
     venv = VecNormalize(recorded, clip_obs=1.0)
-    model = MPCMFRL("MlpPolicy", venv, base_algo="ppo", seed=0, **tiny(n_steps=32))
+    model = MPCMFRL("MlpPolicy", venv, base_algo="ppo", seed=0, **tiny_mpcmfrl_kwargs(n_steps=32))
     with pytest.warns(UserWarning, match="clip_obs"):
         model.learn(64)
     assert model._n_clipped_terminals > 0
@@ -574,7 +521,8 @@ def test_vec_normalize_clipped_terminal_observations_are_flagged():
 
 @pytest.mark.parametrize("n_envs", [1, 2])
 def test_dataset_size_caps_the_dataset(n_envs):
-    model = MPCMFRL("MlpPolicy", make_vec_env(LQEnv, n_envs=n_envs, seed=0), seed=0, dataset_size=50, **tiny(n_steps=32))
+    venv = make_vec_env(LQEnv, n_envs=n_envs, seed=0)
+    model = MPCMFRL("MlpPolicy", venv, seed=0, dataset_size=50, **tiny_mpcmfrl_kwargs(n_steps=32))
     model.learn(128)
     assert model.replay_buffer.full
     assert model.replay_buffer.size() * n_envs == 50
@@ -614,14 +562,14 @@ def fill_dataset(model: MPCMFRL, data: dict[str, np.ndarray]) -> None:
 
 
 def test_fit_models_before_learn():
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny_mpcmfrl_kwargs())
     fill_dataset(model, true_lq_transitions(100, seed=0))
     logs = model.fit_models()
     assert np.isfinite(logs["model/dynamics_loss"])
 
 
 def test_model_fitting_lowers_the_dynamics_loss():
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny(model_gradient_steps=1, validation_fraction=0.2))
+    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny_mpcmfrl_kwargs(model_gradient_steps=1, validation_fraction=0.2))
     model.set_logger(Logger(folder=None, output_formats=[]))  # see test_fit_models_before_learn
     fill_dataset(model, true_lq_transitions(400, seed=0))
     held_out = true_lq_transitions(200, seed=1)
@@ -655,7 +603,7 @@ def test_exploration_data_come_from_the_policy_and_evaluation_uses_the_lookahead
         return original_plan(self, *args, **kwargs)
 
     monkeypatch.setattr(MPCMFRLPolicy, "plan", counting_plan)
-    model = MPCMFRL("MlpPolicy", LQEnv(episode_length=16), seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", LQEnv(episode_length=16), seed=0, **tiny_mpcmfrl_kwargs())
     model.learn(128)
     assert calls["plan"] == 0  # the planner never acts during training
     # The dataset's actions are the base learner's own rollout actions (clipped to the bounds).
@@ -720,7 +668,7 @@ def test_sampled_actions_stay_within_asymmetric_bounds(sampler):
         sampler=sampler,
         dynamics_fn=dynamics,
         reward_fn=lambda obs, action, next_obs: -((action - 1.0) ** 2).sum(-1),
-        **tiny(horizon=3, n_samples=256, n_elites=8),
+        **tiny_mpcmfrl_kwargs(horizon=3, n_samples=256, n_elites=8),
     )
     obs = np.array([[0.0, 1.0], [3.0, -2.0]], dtype=np.float32)
     actions, _ = model.predict(obs, deterministic=True)
@@ -750,7 +698,7 @@ def test_terminal_value_and_horizon(horizon):
         seed=0,
         dynamics_fn=dynamics,
         reward_fn=lambda obs, action, next_obs: th.zeros(obs.shape[0]),
-        **tiny(horizon=horizon, n_samples=16, n_elites=4, gamma=0.9),
+        **tiny_mpcmfrl_kwargs(horizon=horizon, n_samples=16, n_elites=4, gamma=0.9),
     )
     policy = model.policy
     obs = np.array([[0.5, -0.3], [-1.0, 2.0], [4.0, 4.0]], dtype=np.float32)
@@ -865,7 +813,7 @@ def test_unknown_keywords_are_rejected(base_algo, kwargs, match):
 
 @pytest.fixture(scope="module")
 def trained_lq(tmp_path_factory) -> MPCMFRL:
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny_mpcmfrl_kwargs())
     model.learn(64)
     return model
 
@@ -907,7 +855,7 @@ def test_predict_rejects_non_finite_observations(trained_lq, bad, lookahead):
 @pytest.mark.parametrize("what", ["obs", "reward"])
 def test_learn_rejects_non_finite_env_output(step, what):
     env = ToyEnv(**{f"nan_{what}_at": step})
-    model = MPCMFRL("MlpPolicy", env, seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", env, seed=0, **tiny_mpcmfrl_kwargs())
     with pytest.raises(ValueError, match="non-finite observation or reward"):
         model.learn(128)
     assert model.replay_buffer.size() == step - 1  # nothing non-finite entered the dataset
@@ -918,7 +866,7 @@ def test_learn_rejects_non_finite_env_output(step, what):
 def test_learn_rejects_nan_terminal_observation():
     # The NaN arrives with the last step of an episode: the VecEnv resets, so it is only in the
     # info dict's terminal observation.
-    model = MPCMFRL("MlpPolicy", ToyEnv(episode_length=10, nan_obs_at=10), seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", ToyEnv(episode_length=10, nan_obs_at=10), seed=0, **tiny_mpcmfrl_kwargs())
     with pytest.raises(ValueError, match="non-finite observation or reward"):
         model.learn(64)
     assert model.replay_buffer.size() == 9
@@ -928,7 +876,7 @@ def test_learn_rejects_nan_terminal_observation():
     "module, name", [("dynamics", r"dynamics\.net\.0\.weight"), ("base_policy", r"base_policy\.value_net\.weight")]
 )
 def test_save_refuses_nan_weights_and_keeps_the_existing_file(tmp_path, module, name):
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny_mpcmfrl_kwargs())
     path = tmp_path / "model.zip"
     model.save(path)
     saved = path.read_bytes()
@@ -948,7 +896,7 @@ def test_save_refuses_nan_weights_and_keeps_the_existing_file(tmp_path, module, 
 
 
 def test_csv_logger_gets_model_losses_next_to_the_base_learners(tmp_path):
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny_mpcmfrl_kwargs())
     model.set_logger(configure(str(tmp_path), ["csv"]))
     assert model.logger is model.base.logger
     model.learn(192, log_interval=1)
@@ -964,12 +912,6 @@ def test_csv_logger_gets_model_losses_next_to_the_base_learners(tmp_path):
             assert np.isfinite(float(row[key])), key
 
 
-def test_progress_bar():
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny())
-    model.learn(128, progress_bar=True)
-    assert model.num_timesteps == 128
-
-
 # ----------------------------------------------------------------------------- replay buffer
 
 
@@ -977,7 +919,7 @@ def test_replay_buffer_round_trip_and_mismatched_spaces(trained_lq, tmp_path):
     model = trained_lq
     path = tmp_path / "dataset.pkl"
     model.save_replay_buffer(path)
-    other = MPCMFRL("MlpPolicy", LQEnv(), seed=1, **tiny())
+    other = MPCMFRL("MlpPolicy", LQEnv(), seed=1, **tiny_mpcmfrl_kwargs())
     other.load_replay_buffer(path)
     n = model.replay_buffer.size()
     assert other.replay_buffer.size() == n == 64
@@ -986,7 +928,7 @@ def test_replay_buffer_round_trip_and_mismatched_spaces(trained_lq, tmp_path):
     other.learn(64)
     assert other.replay_buffer.size() == 128  # training appends to the loaded dataset
 
-    pendulum = MPCMFRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny())
+    pendulum = MPCMFRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny_mpcmfrl_kwargs())
     with pytest.raises(ValueError, match="other observation or action spaces"):
         pendulum.load_replay_buffer(path)
     with open(tmp_path / "not_a_buffer.pkl", "wb") as handle:

@@ -24,7 +24,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
 from sb3_dvpmc.common.ensemble import check_ensemble_settings
 from sb3_dvpmc.common.model_fitting import fit_transition_models
-from sb3_dvpmc.common.utils import ActingMixin, ActingSetting, check_finite_weights
+from sb3_dvpmc.common.utils import ActingMixin, ActingSetting, check_finite_weights, check_not_in_policy_kwargs
 from sb3_dvpmc.mpcmfrl.policies import DynamicsFn, LookaheadSettings, MPCMFRLPolicy, RewardFn
 
 SelfMPCMFRL = TypeVar("SelfMPCMFRL", bound="MPCMFRL")
@@ -247,6 +247,12 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
         except ValueError as error:
             raise ValueError(f"Invalid MPCMFRL parameter: {error}") from error
         self._check_base_kwargs(base_class, base_kwargs)
+        # policy_kwargs go to the base learner's policy: a setting of MPCMFRL or of its base learner is no network setting.
+        own = dict(acting, dynamics_model=dynamics_model, ensemble_kwargs=ensemble_kwargs, learn_termination=learn_termination)
+        for name, parameter in inspect.signature(base_class.__init__).parameters.items():
+            if name not in ("self", "policy", "env", "policy_kwargs", "_init_setup_model"):
+                own[name] = base_kwargs.get(name, parameter.default)
+        check_not_in_policy_kwargs("MPCMFRL", own, policy_kwargs)
         for name, value in (
             ("dataset_size", dataset_size),
             ("model_gradient_steps", model_gradient_steps),
