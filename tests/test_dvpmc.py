@@ -417,3 +417,14 @@ def test_ensemble_dvpmc_learns_predicts_and_round_trips(tmp_path):
     states = sample_observations(env, 6, seed=20)
     predictions = open_loop_predictions(predictive_model(loaded), states, np.zeros((5, 1), np.float32), horizon=2)
     assert predictions.shape == (4, 2, 4) and np.all(np.isfinite(predictions))
+
+
+def test_a_memory_of_another_planner_starts_afresh():
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_dvpmc_kwargs())
+    obs = np.zeros((2, 3), np.float32)
+    _, state = model.predict(obs, deterministic=True)
+    model.set_acting(planner="icem")
+    fresh, _ = model.predict(obs, state=None, deterministic=True)
+    np.testing.assert_array_equal(model.predict(obs, state=state, deterministic=True)[0], fresh)
+    with pytest.raises(ValueError, match="state must be what DVPMC's predict"):
+        model.predict(obs, state=[np.zeros((2, 3, 1))])

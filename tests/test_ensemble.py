@@ -1,11 +1,15 @@
-"""The probabilistic ensemble: bootstrapping, calibrated variances, soft bounds, TS-1 and TS-inf."""
+"""
+The probabilistic ensemble behind the dynamics-model interface: bootstrapping, validation logs,
+calibrated variances, soft bounds, TS-1 and TS-inf, and the settings that build it.
+"""
 
 import numpy as np
 import pytest
 import torch as th
 
-from sb3_dvpmc.common.ensemble import ProbabilisticEnsemble, check_ensemble_settings
-from sb3_dvpmc.common.model_fitting import bootstrap_indices, ensemble_minibatch, fit_transition_models
+from sb3_dvpmc.common.ensemble import ProbabilisticEnsemble, check_ensemble_settings, make_dynamics
+from sb3_dvpmc.common.model_fitting import fit_transition_models, validation_split
+from sb3_dvpmc.common.models import DynamicsModel, PredictiveModel
 
 
 def transitions(n: int, obs_dim: int = 3, action_dim: int = 2, seed: int = 0) -> dict[str, np.ndarray]:
@@ -88,18 +92,60 @@ def test_members_differ_at_init_and_bootstrap_makes_identical_members_differ():
 
 def test_bootstrap_resamples_are_with_replacement_and_per_member():
     th.manual_seed(0)
+    ensemble = ProbabilisticEnsemble(3, 2, [8], n_members=4)
     train_idx = th.arange(10, 210)
-    boot = bootstrap_indices(train_idx, 4)
+    ensemble.begin_fit(train_idx)
+    boot = ensemble._bootstrap
     assert boot.shape == (4, 200)
     assert th.isin(boot, train_idx).all()
     for row in boot:
         n_unique = len(th.unique(row))
         assert 100 < n_unique < 160  # about 63% of the points appear in a bootstrap resample
     assert not th.equal(boot[0], boot[1])
-    picks = ensemble_minibatch(boot, 64)
+    shared = train_idx[th.randint(200, (64,))]
+    picks = ensemble.minibatch(train_idx, shared)
     assert picks.shape == (4, 64)
     for m in range(4):
         assert th.isin(picks[m], boot[m]).all()
+    # Members draw from their own resamples, not the shared draw the reward and termination models train on.
+    assert not all(th.equal(picks[m], shared) for m in range(4))
+    assert not th.equal(picks[0], picks[1])
+    # Every fit draws a new resample.
+    ensemble.begin_fit(train_idx)
+    assert not th.equal(ensemble._bootstrap, boot)
+
+
+def test_minibatch_without_begin_fit_draws_a_bootstrap():
+    ensemble = ProbabilisticEnsemble(3, 2, [8], n_members=3)
+    assert ensemble._bootstrap is None
+    train_idx = th.arange(50, 100)
+    picks = ensemble.minibatch(train_idx, train_idx[:16])
+    assert picks.shape == (3, 16) and th.isin(picks, train_idx).all()
+    assert ensemble._bootstrap is not None and ensemble._bootstrap.shape == (3, 50)
+
+
+def test_fit_trains_every_member_on_its_own_bootstrap_of_the_training_split():
+    data = transitions(300)
+    ensemble = ProbabilisticEnsemble(3, 2, [16], n_members=3)
+    seen = []
+    original = ensemble.loss
+
+    def recording(obs, action, next_obs):
+        seen.append(obs.shape)
+        return original(obs, action, next_obs)
+
+    ensemble.loss = recording  # type: ignore[method-assign]
+    th.manual_seed(0)
+    fit(ensemble, data, steps=5)
+    train_idx, _ = validation_split(300, 0.1)
+    boot = ensemble._bootstrap
+    assert boot.shape == (3, len(train_idx))
+    assert th.isin(boot, th.as_tensor(train_idx)).all()  # drawn from the training split only
+    # The training steps see (n_members, batch, obs_dim) minibatches; validation sees one shared batch.
+    assert seen[:5] == [th.Size([3, 128, 3])] * 5
+    first = boot.clone()
+    fit(ensemble, data, steps=1)
+    assert not th.equal(ensemble._bootstrap, first)
 
 
 def test_fitting_lowers_validation_error_of_the_mean():
@@ -109,6 +155,30 @@ def test_fitting_lowers_validation_error_of_the_mean():
     before = fit(ensemble, data, steps=1)["model/dynamics_val_loss"]
     after = fit(ensemble, data, steps=300)["model/dynamics_val_loss"]
     assert after < 0.25 * before
+
+
+def test_ensemble_is_a_dynamics_model_with_its_own_validation_logs():
+    data = transitions(200)
+    ensemble = ProbabilisticEnsemble(3, 2, [16], n_members=3)
+    assert isinstance(ensemble, DynamicsModel)
+    ensemble.set_normalizers(data["obs"], data["next_obs"])
+    obs, action, next_obs = (th.as_tensor(data[key][:60]) for key in ("obs", "actions", "next_obs"))
+    with th.no_grad():
+        logs = ensemble.validation_logs(obs, action, next_obs)
+        assert set(logs) == {"model/dynamics_val_loss", "model/dynamics_val_nll", "model/ensemble_spread"}
+        # The MSE of the ensemble mean (comparable with the deterministic model's), the members' NLL, their spread.
+        mean, _ = ensemble.member_forward(obs.expand(3, 60, 3), action.expand(3, 60, 2))
+        target = ensemble.target(obs, next_obs)
+        assert logs["model/dynamics_val_loss"] == pytest.approx(th.mean((mean.mean(dim=0) - target) ** 2).item(), rel=1e-5)
+        assert logs["model/dynamics_val_loss"] == pytest.approx(ensemble.mean_mse(obs, action, next_obs).item(), rel=1e-6)
+        assert logs["model/dynamics_val_nll"] == pytest.approx(ensemble.nll(obs, action, next_obs).mean().item(), rel=1e-6)
+        assert logs["model/ensemble_spread"] == pytest.approx(mean.var(dim=0, unbiased=False).mean().item(), rel=1e-5)
+        assert logs["model/ensemble_spread"] > 0.0
+        # The deterministic prediction is the mean of the member means, in standardised and in model units.
+        th.testing.assert_close(ensemble.predict_normalized(obs, action), mean.mean(dim=0))
+        th.testing.assert_close(ensemble(obs, action), obs + ensemble.delta_normalizer.unnormalize(mean.mean(dim=0)))
+    # The target is the standardised state difference.
+    th.testing.assert_close(target, (next_obs - obs - ensemble.delta_normalizer.mean) / ensemble.delta_normalizer.std)
 
 
 def test_predicted_variance_is_calibrated_on_heteroscedastic_data():
@@ -300,3 +370,57 @@ def test_check_ensemble_settings_fills_defaults():
     assert check_ensemble_settings("deterministic", None) == {}
     settings = check_ensemble_settings("ensemble", {"n_particles": 10})
     assert settings == {"n_members": 5, "n_particles": 10, "propagation": "tsinf", "uncertainty_penalty": 0.0}
+
+
+@pytest.mark.parametrize("batch", [12, 13])
+def test_propagator_follows_the_propagation_the_ensemble_was_built_with(batch):
+    state = th.zeros(batch, 2)
+    for propagation in ("tsinf", "ts1", "mean"):
+        ensemble = member_adds_its_index(4)
+        ensemble.propagation = propagation
+        with th.no_grad():
+            # The same generator state, the same draws: the interface's propagator is make_propagator(propagation).
+            out = ensemble.propagator(batch, th.Generator().manual_seed(5))(state, th.zeros(batch, 1))
+            reference = ensemble.make_propagator(batch, propagation, th.Generator().manual_seed(5))(state, th.zeros(batch, 1))
+        th.testing.assert_close(out, reference)
+        if propagation == "tsinf":
+            th.testing.assert_close(out[:, 0], (th.arange(batch) % 4).float(), atol=0.05, rtol=0.0)  # noise std ~0.007
+        if propagation == "mean":
+            th.testing.assert_close(out, th.full((batch, 2), 1.5))  # mean of 0, 1, 2, 3, without noise
+    # The constructor's settings are what the rollout reads.
+    ensemble = ProbabilisticEnsemble(2, 1, [4], n_members=2, n_particles=7, propagation="ts1", uncertainty_penalty=0.3)
+    assert (ensemble.n_particles, ensemble.propagation, ensemble.uncertainty_penalty) == (7, "ts1", 0.3)
+    defaults = ProbabilisticEnsemble(2, 1, [4])
+    settings = (defaults.n_members, defaults.n_particles, defaults.propagation, defaults.uncertainty_penalty)
+    assert settings == (5, 20, "tsinf", 0.0)
+
+
+def test_make_dynamics_builds_either_model():
+    deterministic = make_dynamics("deterministic", 4, 2, [8], batch_norm=True, fixed_dim=1)
+    assert type(deterministic) is PredictiveModel and isinstance(deterministic, DynamicsModel)
+    assert deterministic.fixed_dim == 1 and any(isinstance(m, th.nn.BatchNorm1d) for m in deterministic.modules())
+    # The deterministic model: one particle, no penalty, every row moved by its prediction, the shared minibatch.
+    assert deterministic.n_particles == 1 and deterministic.uncertainty_penalty == 0.0
+    assert deterministic.propagator(10) is None
+    shared = th.arange(5)
+    assert deterministic.minibatch(th.arange(20), shared) is shared
+
+    kwargs = {"n_members": 3, "n_particles": 6, "propagation": "ts1", "uncertainty_penalty": 1}
+    ensemble = make_dynamics("ensemble", 4, 2, [8, 8], fixed_dim=1, ensemble_kwargs=kwargs)
+    assert isinstance(ensemble, ProbabilisticEnsemble)
+    assert (ensemble.n_members, ensemble.n_particles, ensemble.propagation) == (3, 6, "ts1")
+    assert ensemble.uncertainty_penalty == 1.0 and isinstance(ensemble.uncertainty_penalty, float)
+    assert ensemble.fixed_dim == 1 and ensemble.moving_dim == 3
+    assert [tuple(layer.weight.shape) for layer in (ensemble.hidden[0], ensemble.hidden[2], ensemble.head)] == [
+        (3, 5, 8),
+        (3, 8, 8),
+        (3, 8, 6),
+    ]
+    default = make_dynamics("ensemble", 4, 2, [8])
+    assert (default.n_members, default.n_particles, default.propagation, default.uncertainty_penalty) == (5, 20, "tsinf", 0.0)
+    with pytest.raises(ValueError, match="batch_norm=True is not supported with dynamics_model='ensemble'"):
+        make_dynamics("ensemble", 4, 2, [8], batch_norm=True)
+    with pytest.raises(ValueError, match="only apply to dynamics_model='ensemble'"):
+        make_dynamics("deterministic", 4, 2, [8], ensemble_kwargs={"n_particles": 3})
+    with pytest.raises(ValueError, match="n_particles=0"):
+        make_dynamics("ensemble", 4, 2, [8], ensemble_kwargs={"n_particles": 0})

@@ -935,3 +935,21 @@ def test_replay_buffer_round_trip_and_mismatched_spaces(trained_lq, tmp_path):
         pickle.dump({"observations": np.zeros(3)}, handle)
     with pytest.raises(ValueError, match="does not hold an SB3 ReplayBuffer"):
         pendulum.load_replay_buffer(tmp_path / "not_a_buffer.pkl")
+
+
+def test_learned_termination_cuts_the_lookahead_once_terminations_were_seen():
+    model = MPCMFRL("MlpPolicy", "InvertedPendulum-v5", seed=0, learn_termination=True, **tiny_mpcmfrl_kwargs())
+    assert model.policy.make_rollout().termination_fn is None  # nothing learned yet: no cut
+    model.learn(256)
+    model.model_gradient_steps = 300
+    logs = model.fit_models()
+    assert logs["model/n_terminal"] > 0 and np.isfinite(logs["model/termination_loss"])
+    rollout = model.policy.make_rollout()
+    assert rollout.termination_fn is not None
+    # A fallen pole (|angle| > 0.2) is predicted to terminate, an upright one not.
+    upright, fallen = th.zeros(1, 4), th.tensor([[0.0, 0.6, 0.0, 0.0]])
+    with th.no_grad():
+        assert rollout.termination_fn(upright, th.zeros(1, 1), upright).item() < 0.5
+        assert rollout.termination_fn(fallen, th.zeros(1, 1), fallen).item() > 0.5
+    without = MPCMFRL("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_mpcmfrl_kwargs())
+    assert without.policy.termination_model is None

@@ -1,21 +1,29 @@
 """
-Unit tests of the planners (CEM, MPPI, iCEM): optimisation of known objectives, bounds, warm start,
-reset, iCEM's coloured noise and kept elites, proposals, and bad settings.
+Unit tests of the planners (CEM, MPPI, iCEM): optimisation of known objectives, bounds, the warm
+start carried in the planner memory, forgetting done envs, planners as functions of their
+arguments, iCEM's coloured noise and kept elites, proposals, and the validated settings objects.
 """
 
-import math
+import dataclasses
+from typing import Any
 
 import pytest
 import torch as th
 
 from sb3_dvpmc.common.planners import (
+    PLANNER_SETTINGS,
     PLANNERS,
+    BasePlanner,
     CEMPlanner,
+    CEMSettings,
     ICEMPlanner,
+    ICEMSettings,
     MPPIPlanner,
-    check_planner_settings,
+    MPPISettings,
+    PlannerSettings,
     coloured_noise,
     make_planner,
+    planner_settings,
 )
 
 
@@ -29,20 +37,27 @@ def quadratic_score(target: th.Tensor):
 
 
 def make_cem(action_dim: int = 2, horizon: int = 3, **kwargs) -> CEMPlanner:
-    settings = {"population_size": 300, "n_elites": 30, "n_iterations": 10, "init_std": 0.5}
+    settings: dict[str, Any] = {"population_size": 300, "n_elites": 30, "n_iterations": 10, "init_std": 0.5}
     settings.update(kwargs)
-    return CEMPlanner(action_dim, horizon=horizon, **settings)
+    return CEMPlanner(action_dim, CEMSettings(horizon=horizon, **settings))
 
 
 def seeded(seed: int = 0) -> th.Generator:
     return th.Generator().manual_seed(seed)
 
 
+def small_planner(name: str, horizon: int = 3, population_size: int = 20, n_iterations: int = 2) -> BasePlanner:
+    """A small planner of any kind (CEM and iCEM with 4 elites)."""
+    elites = {} if name == "mppi" else {"n_elites": 4}
+    return make_planner(name, 2, horizon=horizon, population_size=population_size, n_iterations=n_iterations, **elites)
+
+
 def test_cem_finds_interior_optimum():
     target = th.tensor([0.6, -0.3])
     planner = make_cem()
-    action = planner.plan(th.zeros(1, 4), quadratic_score(target), generator=seeded())
+    action, memory = planner.plan(th.zeros(1, 4), quadratic_score(target), generator=seeded())
     assert action.shape == (1, 2)
+    assert set(memory) == {"plan"} and memory["plan"].shape == (1, 3, 2)
     th.testing.assert_close(action[0], target, atol=0.05, rtol=0.0)
 
 
@@ -50,16 +65,16 @@ def test_cem_finds_optimum_of_each_horizon_step():
     # A different optimum at each step: the whole optimised sequence (visible as the warm start) matches it.
     targets = th.tensor([[0.5, -0.5], [-0.7, 0.2], [0.1, 0.8]])
     planner = make_cem()
-    action = planner.plan(th.zeros(1, 4), quadratic_score(targets), generator=seeded())
+    action, memory = planner.plan(th.zeros(1, 4), quadratic_score(targets), generator=seeded())
     th.testing.assert_close(action[0], targets[0], atol=0.05, rtol=0.0)
-    warm = planner.get_state()["1"][0]
+    warm = memory["plan"][0]
     th.testing.assert_close(warm[:-1], targets[1:], atol=0.05, rtol=0.0)
 
 
 def test_cem_clips_outside_optimum_to_bounds():
     target = th.tensor([1.7, -3.0])
     planner = make_cem()
-    action = planner.plan(th.zeros(1, 4), quadratic_score(target), generator=seeded())
+    action, _ = planner.plan(th.zeros(1, 4), quadratic_score(target), generator=seeded())
     th.testing.assert_close(action[0], th.tensor([1.0, -1.0]), atol=0.05, rtol=0.0)
     assert action.abs().max() <= 1.0
 
@@ -75,14 +90,16 @@ def test_cem_respects_bounds_always(seed):
         seen.append(actions.clone())
         return (actions * weights[:, None]).sum(dim=(-1, -2))
 
-    planner = CEMPlanner(2, horizon=4, population_size=20, n_elites=3, n_iterations=4, init_std=5.0, min_std=1.0)
+    planner = make_planner("cem", 2, horizon=4, population_size=20, n_elites=3, n_iterations=4, init_std=5.0, min_std=1.0)
+    memory = None
     for _ in range(3):  # also through the warm start
-        action = planner.plan(th.zeros(3, 1), score_fn, generator=seeded(seed))
+        action, memory = planner.plan(th.zeros(3, 1), score_fn, memory, generator=seeded(seed))
         assert action.shape == (3, 2)
         assert th.all(action >= -1.0) and th.all(action <= 1.0)
     candidates = th.cat(seen)
     assert th.all(candidates >= -1.0) and th.all(candidates <= 1.0)
-    warm = planner.get_state()["3"]
+    warm = memory["plan"]
+    assert warm.shape == (3, 4, 2)
     assert th.all(warm >= -1.0) and th.all(warm <= 1.0)
 
 
@@ -96,105 +113,170 @@ def test_cem_ignores_non_finite_scores():
         return th.where(first > 0.8, th.full_like(score, float("inf")), score)
 
     planner = make_cem(action_dim=1, horizon=1)
-    action = planner.plan(th.zeros(1, 1), score_fn, generator=seeded())
+    action, _ = planner.plan(th.zeros(1, 1), score_fn, generator=seeded())
     assert th.isfinite(action).all()
     assert action.item() <= 0.05  # the best finite candidates lie at 0 from below
 
 
 def test_cem_is_reproducible_with_seeded_generator():
     score = quadratic_score(th.tensor([0.2, 0.4]))
-    first = make_cem(n_iterations=2, population_size=16, n_elites=4).plan(th.zeros(2, 3), score, generator=seeded(7))
-    second = make_cem(n_iterations=2, population_size=16, n_elites=4).plan(th.zeros(2, 3), score, generator=seeded(7))
-    other = make_cem(n_iterations=2, population_size=16, n_elites=4).plan(th.zeros(2, 3), score, generator=seeded(8))
+
+    def plan(seed: int):
+        return make_cem(n_iterations=2, population_size=16, n_elites=4).plan(th.zeros(2, 3), score, generator=seeded(seed))
+
+    first, first_memory = plan(7)
+    second, second_memory = plan(7)
+    other, _ = plan(8)
     th.testing.assert_close(first, second, atol=0.0, rtol=0.0)
+    th.testing.assert_close(first_memory["plan"], second_memory["plan"], atol=0.0, rtol=0.0)
     assert not th.equal(first, other)
 
 
 class SpyCEM(CEMPlanner):
-    """Records the initial mean and the optimised mean of every optimisation."""
+    """Records the memory each optimisation starts from and the plan it returns."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.init_means: list[th.Tensor] = []
         self.results: list[th.Tensor] = []
 
-    def _optimize(self, obs, init_mean, score_fn, generator):
-        self.init_means.append(init_mean.clone())
-        result = super()._optimize(obs, init_mean, score_fn, generator)
+    def _optimize(self, obs, memory, score_fn, generator, proposals):
+        self.init_means.append(memory["plan"].clone())
+        result, extra = super()._optimize(obs, memory, score_fn, generator, proposals)
         self.results.append(result.clone())
-        return result
+        return result, extra
 
 
 def test_warm_start_is_plan_shifted_by_one_step():
     targets = th.tensor([[0.5, -0.5], [-0.7, 0.2], [0.1, 0.8], [0.3, 0.3]])
-    planner = SpyCEM(2, horizon=4, population_size=50, n_elites=5, n_iterations=3)
+    planner = SpyCEM(2, CEMSettings(horizon=4, population_size=50, n_elites=5, n_iterations=3))
     obs = th.zeros(3, 5)
     score = quadratic_score(targets)
 
-    action = planner.plan(obs, score, generator=seeded())
+    action, memory = planner.plan(obs, score, generator=seeded())
     # No warm start yet: the first optimisation starts at the centre of the bounds.
     assert th.equal(planner.init_means[0], th.zeros(3, 4, 2))
     plan = planner.results[0].clamp(-1.0, 1.0)
     assert th.equal(action, plan[:, 0])
-    warm = planner.get_state()["3"]
+    warm = memory["plan"]
     assert warm.shape == (3, 4, 2)
     assert th.equal(warm[:, :-1], plan[:, 1:])
     assert th.equal(warm[:, -1], th.zeros(3, 2))
 
-    # The next plan of the same batch size starts from that shifted plan ...
-    planner.plan(obs, score, generator=seeded())
+    # The next plan starts from the memory it is given: that shifted plan ...
+    planner.plan(obs, score, memory, generator=seeded())
     assert th.equal(planner.init_means[1], warm)
-    # ... and a batch of another size starts from zeros and does not touch it.
-    planner.plan(th.zeros(2, 5), score, generator=seeded())
-    assert th.equal(planner.init_means[2], th.zeros(2, 4, 2))
-    assert set(planner.get_state()) == {"2", "3"}
+    # ... and from zeros without one (the planner keeps nothing between calls).
+    planner.plan(obs, score, generator=seeded())
+    assert th.equal(planner.init_means[2], th.zeros(3, 4, 2))
 
 
 def test_current_mean_is_always_a_candidate():
-    planner = CEMPlanner(1, horizon=2, population_size=8, n_elites=2, n_iterations=1)
-    planner.set_state({"2": th.tensor([[[0.3], [-0.4]], [[0.9], [0.1]]])})
+    planner = CEMPlanner(1, CEMSettings(horizon=2, population_size=8, n_elites=2, n_iterations=1))
+    warm = th.tensor([[[0.3], [-0.4]], [[0.9], [0.1]]])
     seen = []
 
     def score_fn(obs, actions):
         seen.append(actions.clone())
         return -actions.pow(2).sum(dim=(-1, -2))
 
-    planner.plan(th.zeros(2, 1), score_fn, generator=seeded())
-    assert th.equal(seen[0][:, 0], th.tensor([[[0.3], [-0.4]], [[0.9], [0.1]]]))
+    planner.plan(th.zeros(2, 1), score_fn, {"plan": warm}, generator=seeded())
+    assert th.equal(seen[0][:, 0], warm)
 
 
-def test_reset_some_envs_and_all():
-    planner = CEMPlanner(2, horizon=3, population_size=10, n_elites=2, n_iterations=1)
+@pytest.mark.parametrize("name", ["cem", "mppi", "icem"])
+def test_initial_memory_is_zero_and_is_the_start_without_memory(name):
+    planner = small_planner(name, population_size=30)
+    memory = planner.initial_memory(4)
+    expected_keys = {"plan", "elites"} if name == "icem" else {"plan"}
+    assert set(memory) == expected_keys
+    assert memory["plan"].shape == (4, 3, 2)
+    if name == "icem":
+        assert memory["elites"].shape == (4, planner.settings.n_keep, 3, 2)
+    assert all(th.equal(value, th.zeros_like(value)) for value in memory.values())
+    # Planning from the zero memory is planning without memory.
+    score = per_env_quadratic(th.full((4, 3, 2), 0.4))
+    fresh_action, fresh_memory = planner.plan(th.zeros(4, 1), score, None, generator=seeded(2))
+    zero_action, zero_memory = planner.plan(th.zeros(4, 1), score, memory, generator=seeded(2))
+    assert th.equal(fresh_action, zero_action)
+    assert fresh_memory.keys() == zero_memory.keys() == memory.keys()
+    assert all(th.equal(fresh_memory[key], zero_memory[key]) for key in memory)
+
+
+@pytest.mark.parametrize("name", ["cem", "mppi", "icem"])
+def test_planner_is_a_function_of_its_arguments(name):
+    # Same observations, memory and seeded generator: the same action and memory, whatever was planned in between.
+    planner = small_planner(name)
+    score = per_env_quadratic(INSIDE_TARGETS)
+    obs = th.zeros(2, 1)
+    _, memory = planner.plan(obs, score, generator=seeded(0))
+    passed = {key: value.clone() for key, value in memory.items()}
+    action, new_memory = planner.plan(obs, score, memory, generator=seeded(1))
+    # Other calls in between (another batch size, other memories) change nothing.
+    planner.plan(th.zeros(5, 1), per_env_quadratic(th.zeros(5, 3, 2)), generator=seeded(3))
+    planner.plan(obs, score, new_memory, generator=seeded(4))
+    again, again_memory = planner.plan(obs, score, memory, generator=seeded(1))
+    assert th.equal(action, again)
+    assert new_memory.keys() == again_memory.keys() == memory.keys()
+    assert all(th.equal(new_memory[key], again_memory[key]) for key in memory)
+    # A second planner with the same settings gives the same answer: nothing is hidden in the instance.
+    twin_action, twin_memory = make_planner(planner.settings, 2).plan(obs, score, memory, generator=seeded(1))
+    assert th.equal(twin_action, action)
+    assert all(th.equal(twin_memory[key], new_memory[key]) for key in memory)
+    # The memory passed in is not modified, and the returned one is a new tensor.
+    assert all(th.equal(memory[key], passed[key]) for key in memory)
+    for key in memory:
+        assert new_memory[key] is not memory[key]
+        assert new_memory[key].data_ptr() != memory[key].data_ptr()
+    # The memory matters: from another memory the same generator gives another plan.
+    other, _ = planner.plan(obs, score, planner.initial_memory(2), generator=seeded(1))
+    assert not th.equal(other, action)
+
+
+def test_memory_of_another_batch_size_is_rejected():
+    planner = make_planner("cem", 2, horizon=3, population_size=10, n_elites=2, n_iterations=1)
+    score = quadratic_score(th.tensor([0.5, 0.5]))
+    _, memory = planner.plan(th.zeros(3, 1), score, generator=seeded())
+    with pytest.raises(ValueError, match="memory is for 3 envs but 2 observations"):
+        planner.plan(th.zeros(2, 1), score, memory, generator=seeded())
+
+
+def test_memory_without_a_needed_entry_is_rejected():
+    planner = make_planner("icem", 2, horizon=3, population_size=10, n_elites=4, n_iterations=1)
+    with pytest.raises(ValueError, match="has no 'elites'"):
+        planner.plan(th.zeros(2, 1), quadratic_score(th.zeros(2)), {"plan": th.zeros(2, 3, 2)}, generator=seeded())
+
+
+@pytest.mark.parametrize("name", ["cem", "mppi", "icem"])
+def test_memory_of_another_horizon_starts_afresh(name):
+    long = small_planner(name, horizon=5)
+    short = small_planner(name, horizon=3)
+    score = per_env_quadratic(th.full((2, 1, 2), 0.6))
+    _, long_memory = long.plan(th.zeros(2, 1), score, generator=seeded(0))
+    assert long_memory["plan"].shape == (2, 5, 2) and long_memory["plan"].abs().sum() > 0.1
+    action, memory = short.plan(th.zeros(2, 1), score, long_memory, generator=seeded(1))
+    fresh_action, fresh_memory = short.plan(th.zeros(2, 1), score, None, generator=seeded(1))
+    assert th.equal(action, fresh_action)
+    assert memory["plan"].shape == (2, 3, 2)
+    assert th.equal(memory["plan"], fresh_memory["plan"])
+
+
+def test_forget_zeroes_the_rows_of_done_envs():
+    planner = make_planner("cem", 2, horizon=3, population_size=10, n_elites=2, n_iterations=1)
     score = quadratic_score(th.tensor([0.8, -0.8]))
-    planner.plan(th.zeros(3, 1), score, generator=seeded())
-    planner.plan(th.zeros(1, 1), score, generator=seeded())
-    before = planner.get_state()
-    assert (before["3"][:, :-1].abs().sum(dim=(1, 2)) > 0.1).all()  # every env has a non-trivial warm start
+    _, memory = planner.plan(th.zeros(3, 1), score, generator=seeded())
+    before = memory["plan"].clone()
+    assert (before[:, :-1].abs().sum(dim=(1, 2)) > 0.1).all()  # every env has a non-trivial warm start
 
-    planner.reset([1], n_envs=3)
-    after = planner.get_state()
-    assert th.equal(after["3"][1], th.zeros(3, 2))
-    assert th.equal(after["3"][[0, 2]], before["3"][[0, 2]])
-    assert th.equal(after["1"], before["1"])  # other batch sizes are untouched
+    after = BasePlanner.forget(memory, th.tensor([False, True, False]))
+    assert th.equal(after["plan"][1], th.zeros(3, 2))
+    assert th.equal(after["plan"][[0, 2]], before[[0, 2]])
+    assert th.equal(memory["plan"], before)  # a new memory; the one passed in is unchanged
 
-    planner.reset([0], n_envs=5)  # an unknown batch size is a no-op
-    assert th.equal(planner.get_state()["3"], after["3"])
-
-    planner.reset()
-    assert planner.get_state() == {}
-
-
-def test_state_round_trip():
-    planner = CEMPlanner(2, horizon=3, population_size=10, n_elites=2, n_iterations=1)
-    planner.plan(th.zeros(2, 1), quadratic_score(th.tensor([0.5, 0.5])), generator=seeded())
-    state = planner.get_state()
-    other = CEMPlanner(2, horizon=3, population_size=10, n_elites=2, n_iterations=1)
-    other.set_state(state)
-    assert th.equal(other.get_state()["2"], state["2"])
-    # The stored state is a copy: planning again does not change it.
-    planner.plan(th.zeros(2, 1), quadratic_score(th.tensor([-0.5, -0.5])), generator=seeded())
-    assert not th.equal(planner.get_state()["2"], state["2"])
-    assert th.equal(other.get_state()["2"], state["2"])
+    nobody = BasePlanner.forget(memory, th.zeros(3, dtype=th.bool))
+    assert th.equal(nobody["plan"], before)
+    everybody = BasePlanner.forget(memory, th.ones(3, dtype=th.bool))
+    assert th.equal(everybody["plan"], planner.initial_memory(3)["plan"])
 
 
 @pytest.mark.parametrize(
@@ -205,22 +287,37 @@ def test_state_round_trip():
         ({"population_size": 4, "n_elites": 5}, "n_elites=5"),
         ({"n_elites": 0}, "n_elites=0"),
         ({"n_iterations": 0}, "n_iterations=0"),
-        ({"smoothing": 1.0}, "smoothing=1.0"),
-        ({"init_std": 0.0}, "init_std=0.0"),
+        ({"smoothing": 1.0}, r"smoothing=1\.0"),
+        ({"init_std": 0.0}, r"init_std=0\.0"),
         ({"init_std": float("inf")}, "init_std=inf"),
-        ({"min_std": 2.0}, "min_std=2.0"),
+        ({"min_std": 2.0}, r"min_std=2\.0"),
     ],
 )
 def test_cem_rejects_bad_settings(kwargs, match):
-    with pytest.raises(ValueError, match=match):
-        CEMPlanner(2, **kwargs)
+    # "name=value: requirement", whichever way the settings are made.
+    with pytest.raises(ValueError, match=f"^{match}: it must"):
+        CEMSettings(**kwargs)
+    with pytest.raises(ValueError, match=f"^{match}: it must"):
+        planner_settings("cem", **kwargs)
+    with pytest.raises(ValueError, match=f"^{match}: it must"):
+        make_planner("cem", 2, **kwargs)
 
 
 def test_make_planner():
     assert "cem" in PLANNERS
     planner = make_planner("cem", 3, horizon=4, population_size=12, n_elites=3)
     assert isinstance(planner, CEMPlanner)
-    assert planner.settings()["horizon"] == 4 and planner.population_size == 12 and planner.action_dim == 3
+    assert isinstance(planner.settings, CEMSettings)
+    assert planner.settings.horizon == 4 and planner.settings.population_size == 12 and planner.action_dim == 3
+    assert planner.horizon == 4
+    # From a settings object, optionally with some settings replaced (validated again).
+    settings = planner_settings("cem", horizon=4, population_size=12, n_elites=3)
+    assert make_planner(settings, 3).settings == settings
+    replaced = make_planner(settings, 3, horizon=6)
+    assert replaced.settings.horizon == 6 and replaced.settings.population_size == 12
+    assert settings.horizon == 4  # the settings object itself is unchanged
+    with pytest.raises(ValueError, match="n_elites=13"):
+        make_planner(settings, 3, n_elites=13)
     with pytest.raises(ValueError, match="planner='pets'"):
         make_planner("pets", 3)
 
@@ -243,15 +340,15 @@ def per_env_quadratic(targets: th.Tensor):
 
 
 def make_mppi(action_dim: int = 2, horizon: int = 3, **kwargs) -> MPPIPlanner:
-    settings = {"population_size": 500, "n_iterations": 15, "temperature": 0.01, "noise_std": 0.2}
+    settings: dict[str, Any] = {"population_size": 500, "n_iterations": 15, "temperature": 0.01, "noise_std": 0.2}
     settings.update(kwargs)
-    return MPPIPlanner(action_dim, horizon=horizon, **settings)
+    return MPPIPlanner(action_dim, MPPISettings(horizon=horizon, **settings))
 
 
 def make_icem(action_dim: int = 2, horizon: int = 3, **kwargs) -> ICEMPlanner:
-    settings = {"population_size": 500, "n_elites": 50, "n_iterations": 15, "decay": 1.1, "min_std": 0.02}
+    settings: dict[str, Any] = {"population_size": 500, "n_elites": 50, "n_iterations": 15, "decay": 1.1, "min_std": 0.02}
     settings.update(kwargs)
-    return ICEMPlanner(action_dim, horizon=horizon, **settings)
+    return ICEMPlanner(action_dim, ICEMSettings(horizon=horizon, **settings))
 
 
 SAMPLING_PLANNERS = {"mppi": make_mppi, "icem": make_icem}
@@ -259,9 +356,9 @@ SAMPLING_PLANNERS = {"mppi": make_mppi, "icem": make_icem}
 TOLERANCE = {"mppi": 0.06, "icem": 0.03}
 
 
-def whole_plan(planner, action: th.Tensor, n_envs: int) -> th.Tensor:
+def whole_plan(action: th.Tensor, memory: dict[str, th.Tensor]) -> th.Tensor:
     """The executed first action and the rest of the plan (kept, shifted, as the warm start)."""
-    return th.cat([action[:, None], planner.get_state()[str(n_envs)][:, :-1]], dim=1)
+    return th.cat([action[:, None], memory["plan"][:, :-1]], dim=1)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -269,11 +366,11 @@ def whole_plan(planner, action: th.Tensor, n_envs: int) -> th.Tensor:
 @pytest.mark.parametrize("name", sorted(SAMPLING_PLANNERS))
 def test_planner_finds_the_optimum_of_each_env(name, targets, seed):
     planner = SAMPLING_PLANNERS[name]()
-    action = planner.plan(th.zeros(2, 4), per_env_quadratic(targets), generator=seeded(seed))
+    action, memory = planner.plan(th.zeros(2, 4), per_env_quadratic(targets), generator=seeded(seed))
     assert action.shape == (2, 2)
     assert th.all(action.abs() <= 1.0)
     expected = targets.clamp(-1.0, 1.0)
-    th.testing.assert_close(whole_plan(planner, action, 2), expected, atol=TOLERANCE[name], rtol=0.0)
+    th.testing.assert_close(whole_plan(action, memory), expected, atol=TOLERANCE[name], rtol=0.0)
 
 
 @pytest.mark.parametrize("name", sorted(SAMPLING_PLANNERS))
@@ -287,17 +384,23 @@ def test_planner_respects_bounds_always(name):
         return (actions * weights[:, None]).sum(dim=(-1, -2))
 
     if name == "mppi":
-        planner: MPPIPlanner | ICEMPlanner = MPPIPlanner(2, horizon=4, population_size=20, n_iterations=3, noise_std=5.0)
+        planner: MPPIPlanner | ICEMPlanner = MPPIPlanner(
+            2, MPPISettings(horizon=4, population_size=20, n_iterations=3, noise_std=5.0)
+        )
     else:
-        planner = ICEMPlanner(2, horizon=4, population_size=20, n_elites=3, n_iterations=3, init_std=5.0, min_std=1.0)
+        planner = ICEMPlanner(
+            2, ICEMSettings(horizon=4, population_size=20, n_elites=3, n_iterations=3, init_std=5.0, min_std=1.0)
+        )
     proposals = 3.0 * th.randn(3, 2, 4, 2)  # out of bounds: clamped
+    memory = None
     for _ in range(3):
-        action = planner.plan(th.zeros(3, 1), score_fn, generator=seeded(0), proposals=proposals)
+        action, memory = planner.plan(th.zeros(3, 1), score_fn, memory, generator=seeded(0), proposals=proposals)
         assert action.shape == (3, 2)
         assert th.all(action >= -1.0) and th.all(action <= 1.0)
     candidates = th.cat([population.flatten() for population in seen])  # iCEM's populations shrink
     assert th.all(candidates >= -1.0) and th.all(candidates <= 1.0)
-    for value in planner.get_state().values():
+    assert set(memory) == ({"plan", "elites"} if name == "icem" else {"plan"})
+    for value in memory.values():
         assert th.all(value >= -1.0) and th.all(value <= 1.0)
 
 
@@ -306,10 +409,11 @@ def test_planner_is_reproducible_with_seeded_generator(name):
     score = per_env_quadratic(INSIDE_TARGETS)
     settings = {"n_iterations": 2, "population_size": 16, **({"n_elites": 4} if name == "icem" else {})}
     make = SAMPLING_PLANNERS[name]
-    first = make(**settings).plan(th.zeros(2, 3), score, generator=seeded(7))
-    second = make(**settings).plan(th.zeros(2, 3), score, generator=seeded(7))
-    other = make(**settings).plan(th.zeros(2, 3), score, generator=seeded(8))
+    first, first_memory = make(**settings).plan(th.zeros(2, 3), score, generator=seeded(7))
+    second, second_memory = make(**settings).plan(th.zeros(2, 3), score, generator=seeded(7))
+    other, _ = make(**settings).plan(th.zeros(2, 3), score, generator=seeded(8))
     th.testing.assert_close(first, second, atol=0.0, rtol=0.0)
+    assert all(th.equal(first_memory[key], second_memory[key]) for key in first_memory)
     assert not th.equal(first, other)
 
 
@@ -319,14 +423,17 @@ def test_optimal_warm_start_is_kept(name):
     targets = INSIDE_TARGETS
     kwargs = {"population_size": 8, "n_iterations": 2}
     if name == "cem":
-        planner = CEMPlanner(2, horizon=3, n_elites=1, smoothing=0.0, **kwargs)
+        planner: BasePlanner = CEMPlanner(2, CEMSettings(horizon=3, n_elites=1, smoothing=0.0, **kwargs))
     elif name == "mppi":
-        planner = MPPIPlanner(2, horizon=3, temperature=1e-4, **kwargs)
+        planner = MPPIPlanner(2, MPPISettings(horizon=3, temperature=1e-4, **kwargs))
     else:
-        planner = ICEMPlanner(2, horizon=3, n_elites=1, **kwargs)
-    planner.set_state({"2": targets.clone()})
-    action = planner.plan(th.zeros(2, 1), per_env_quadratic(targets), generator=seeded())
+        planner = ICEMPlanner(2, ICEMSettings(horizon=3, n_elites=1, **kwargs))
+    memory = {**planner.initial_memory(2), "plan": targets.clone()}
+    action, _ = planner.plan(th.zeros(2, 1), per_env_quadratic(targets), memory, generator=seeded())
     th.testing.assert_close(action, targets[:, 0], atol=1e-5, rtol=0.0)
+    # Without the warm start the same few samples do not find it.
+    cold, _ = planner.plan(th.zeros(2, 1), per_env_quadratic(targets), generator=seeded())
+    assert (cold - targets[:, 0]).abs().max() > 0.05
 
 
 def test_mppi_weights_are_a_stable_softmax_without_non_finite_scores():
@@ -346,19 +453,20 @@ def test_mppi_weights_are_a_stable_softmax_without_non_finite_scores():
 
 
 def test_mppi_update_is_the_score_weighted_mean():
-    planner = MPPIPlanner(1, horizon=2, population_size=6, n_iterations=1, temperature=0.5, noise_std=[0.4])
+    planner = MPPIPlanner(1, MPPISettings(horizon=2, population_size=6, n_iterations=1, temperature=0.5, noise_std=[0.4]))
     seen = []
 
     def score_fn(obs, actions):
         seen.append(actions.clone())
         return -((actions - 0.3) ** 2).sum(dim=(-1, -2))
 
-    planner.plan(th.zeros(1, 1), score_fn, generator=seeded())
+    action, memory = planner.plan(th.zeros(1, 1), score_fn, generator=seeded())
     samples = seen[0]
     weights = th.softmax(score_fn(None, samples) / 0.5, dim=1)
     expected = (weights[:, :, None, None] * samples).sum(dim=1)
-    th.testing.assert_close(planner.get_state()["1"][:, :-1], expected[:, 1:])
-    # The noise has the requested standard deviation (candidate 0 is the mean itself).
+    th.testing.assert_close(action, expected[:, 0])
+    th.testing.assert_close(memory["plan"][:, :-1], expected[:, 1:])
+    # Candidate 0 is the mean itself (zero without a warm start).
     assert th.equal(samples[:, 0], th.zeros(1, 2, 1))
 
 
@@ -368,7 +476,7 @@ def test_mppi_ignores_non_finite_scores():
         return th.where(actions[..., 0, 0] > 0.0, th.full_like(score, float("nan")), score)
 
     planner = make_mppi(action_dim=1, horizon=1, temperature=0.01)
-    action = planner.plan(th.zeros(1, 1), score_fn, generator=seeded())
+    action, _ = planner.plan(th.zeros(1, 1), score_fn, generator=seeded())
     assert th.isfinite(action).all()
     assert -0.05 <= action.item() <= 0.0  # the best finite candidates lie at 0 from below
 
@@ -405,9 +513,11 @@ def test_icem_samples_are_coloured_along_the_horizon(beta, low, high):
         seen.append(actions.clone())
         return th.zeros(actions.shape[:2])
 
-    planner = ICEMPlanner(2, horizon=32, population_size=400, n_elites=10, n_iterations=1, noise_beta=beta, init_std=0.2)
+    settings = ICEMSettings(horizon=32, population_size=400, n_elites=10, n_iterations=1, noise_beta=beta, init_std=0.2)
+    planner = ICEMPlanner(2, settings)
     planner.plan(th.zeros(3, 1), score_fn, generator=seeded())
-    samples = seen[0][:, 1:]  # without the mean, which is a candidate of the first and last iterations
+    # Without the mean (a candidate of the first and last iterations) and the zero kept elites of a fresh start.
+    samples = seen[0][:, 1 + settings.n_keep :]
     # Lag-1 autocorrelation along the time axis (dim 2), per action dimension.
     x = samples - samples.mean(dim=2, keepdim=True)
     lag1 = (x[:, :, 1:] * x[:, :, :-1]).sum(dim=2) / (x**2).sum(dim=2)
@@ -421,13 +531,13 @@ def test_icem_population_decays_to_its_floor():
         sizes.append(actions.shape[1])
         return -actions.pow(2).sum(dim=(-1, -2))
 
-    planner = ICEMPlanner(1, horizon=2, population_size=100, n_elites=10, n_iterations=5, decay=2.0)
-    assert [planner.population(i) for i in range(5)] == [100, 50, 25, 20, 20]
+    planner = ICEMPlanner(1, ICEMSettings(horizon=2, population_size=100, n_elites=10, n_iterations=5, decay=2.0))
+    assert [planner.settings.population(i) for i in range(5)] == [100, 50, 25, 20, 20]
     planner.plan(th.zeros(2, 1), score_fn, generator=seeded())
     assert sizes == [100, 50, 25, 20, 20]
-    assert planner.max_proposals() == 19
+    assert planner.settings.max_proposals() == 19
     # The floor never exceeds the first population.
-    assert ICEMPlanner(1, population_size=5, n_elites=4, n_iterations=3).population(2) == 5
+    assert ICEMSettings(population_size=5, n_elites=4, n_iterations=3).population(2) == 5
 
 
 class RecordingScore:
@@ -449,89 +559,88 @@ def contains_sequence(population: th.Tensor, sequence: th.Tensor) -> bool:
 
 
 def test_icem_keeps_elites_within_and_across_env_steps():
-    planner = ICEMPlanner(2, horizon=3, population_size=40, n_elites=10, n_iterations=3, keep_elites=0.3)
-    assert planner.n_keep == 3
+    planner = ICEMPlanner(2, ICEMSettings(horizon=3, population_size=40, n_elites=10, n_iterations=3, keep_elites=0.3))
+    assert planner.settings.n_keep == 3
     score = RecordingScore(INSIDE_TARGETS)
-    planner.plan(th.zeros(2, 1), score, generator=seeded())
+    _, memory = planner.plan(th.zeros(2, 1), score, generator=seeded())
     # Within the step: the best n_keep of every iteration are candidates of the next one.
     for (samples, scores), (next_samples, _) in zip(score.seen[:-1], score.seen[1:], strict=True):
         best = th.gather(samples, 1, scores.topk(3, dim=1).indices[:, :, None, None].expand(-1, -1, 3, 2))
         for env in range(2):
             for k in range(3):
                 assert contains_sequence(next_samples[env], best[env, k])
-    # Across steps: the last iteration's best n_keep, shifted by one step, are stored ...
+    # Across steps: the last iteration's best n_keep, shifted by one step, are in the memory ...
     samples, scores = score.seen[-1]
     best = th.gather(samples, 1, scores.topk(3, dim=1).indices[:, :, None, None].expand(-1, -1, 3, 2))
     shifted = th.cat([best[:, :, 1:], th.zeros(2, 3, 1, 2)], dim=2)
-    state = planner.get_state()
-    assert set(state) == {"2", "elites/2"}
-    assert th.equal(state["elites/2"], shifted)
+    assert set(memory) == {"plan", "elites"}
+    assert th.equal(memory["elites"], shifted)
     # ... and are candidates of the first iteration of the next step.
     score.seen.clear()
-    planner.plan(th.zeros(2, 1), score, generator=seeded())
+    planner.plan(th.zeros(2, 1), score, memory, generator=seeded())
     first_population = score.seen[0][0]
     for env in range(2):
         for k in range(3):
             assert contains_sequence(first_population[env], shifted[env, k])
 
 
-def test_icem_state_round_trip_continues_exactly():
+def test_icem_memory_continues_exactly():
     score = per_env_quadratic(INSIDE_TARGETS)
-    planner = ICEMPlanner(2, horizon=3, population_size=30, n_elites=6, n_iterations=2, keep_elites=0.5)
-    planner.plan(th.zeros(2, 1), score, generator=seeded(0))
-    state = planner.get_state()
-    expected = planner.plan(th.zeros(2, 1), score, generator=seeded(1))
-    expected_state = planner.get_state()
+    settings = ICEMSettings(horizon=3, population_size=30, n_elites=6, n_iterations=2, keep_elites=0.5)
+    planner = ICEMPlanner(2, settings)
+    _, memory = planner.plan(th.zeros(2, 1), score, generator=seeded(0))
+    expected, expected_memory = planner.plan(th.zeros(2, 1), score, memory, generator=seeded(1))
 
-    restored = ICEMPlanner(2, horizon=3, population_size=30, n_elites=6, n_iterations=2, keep_elites=0.5)
-    restored.set_state(state)
-    assert th.equal(restored.plan(th.zeros(2, 1), score, generator=seeded(1)), expected)
-    after = restored.get_state()
-    assert after.keys() == expected_state.keys()
-    assert all(th.equal(after[key], expected_state[key]) for key in after)
+    # The memory, copied (as SB3's state does, through numpy) to another planner, continues exactly.
+    copied = {key: th.as_tensor(value.numpy().copy()) for key, value in memory.items()}
+    restored = ICEMPlanner(2, settings)
+    action, after = restored.plan(th.zeros(2, 1), score, copied, generator=seeded(1))
+    assert th.equal(action, expected)
+    assert after.keys() == expected_memory.keys()
+    assert all(th.equal(after[key], expected_memory[key]) for key in after)
 
-    # Without the kept elites the next plan differs: they are part of the state that matters.
-    without = ICEMPlanner(2, horizon=3, population_size=30, n_elites=6, n_iterations=2, keep_elites=0.5)
-    without.set_state({"2": state["2"]})
-    assert not th.equal(without.plan(th.zeros(2, 1), score, generator=seeded(1)), expected)
+    # Without the kept elites the next plan differs: they are part of the memory that matters.
+    without = {"plan": memory["plan"], "elites": th.zeros_like(memory["elites"])}
+    assert not th.equal(restored.plan(th.zeros(2, 1), score, without, generator=seeded(1))[0], expected)
 
 
-def test_icem_reset_drops_kept_elites_of_some_envs_and_all():
-    planner = ICEMPlanner(2, horizon=3, population_size=30, n_elites=6, n_iterations=2)
-    planner.plan(th.zeros(3, 1), per_env_quadratic(th.full((3, 3, 2), 0.7)), generator=seeded())
-    before = planner.get_state()
-    assert (before["elites/3"][:, :, :-1].abs().sum(dim=(1, 2, 3)) > 0.1).all()  # every env has elites
-    planner.reset([1], n_envs=3)
-    after = planner.get_state()
-    assert th.equal(after["elites/3"][1], th.zeros(1, 3, 2))
-    assert th.equal(after["elites/3"][[0, 2]], before["elites/3"][[0, 2]])
-    assert th.equal(after["3"][1], th.zeros(3, 2))
-    planner.reset()
-    assert planner.get_state() == {}
+def test_icem_forget_drops_kept_elites_of_done_envs():
+    planner = ICEMPlanner(2, ICEMSettings(horizon=3, population_size=30, n_elites=6, n_iterations=2))
+    _, before = planner.plan(th.zeros(3, 1), per_env_quadratic(th.full((3, 3, 2), 0.7)), generator=seeded())
+    assert (before["elites"][:, :, :-1].abs().sum(dim=(1, 2, 3)) > 0.1).all()  # every env has elites
+    after = BasePlanner.forget(before, th.tensor([False, True, False]))
+    assert after.keys() == before.keys()
+    assert th.equal(after["elites"][1], th.zeros(planner.settings.n_keep, 3, 2))
+    assert th.equal(after["elites"][[0, 2]], before["elites"][[0, 2]])
+    assert th.equal(after["plan"][1], th.zeros(3, 2))
+    assert th.equal(after["plan"][[0, 2]], before["plan"][[0, 2]])
+    everybody = BasePlanner.forget(before, th.ones(3, dtype=th.bool))
+    initial = planner.initial_memory(3)
+    assert all(th.equal(everybody[key], initial[key]) for key in initial)
 
 
 # ------------------------------------------------------------------------------ proposals
 
 
-def tiny_planner(name: str) -> CEMPlanner | MPPIPlanner | ICEMPlanner:
+def tiny_planner(name: str) -> BasePlanner:
     """Population 2 (the mean and one more) and a single iteration."""
     if name == "cem":
-        return CEMPlanner(2, horizon=3, population_size=2, n_elites=1, n_iterations=1, smoothing=0.0)
+        return CEMPlanner(2, CEMSettings(horizon=3, population_size=2, n_elites=1, n_iterations=1, smoothing=0.0))
     if name == "mppi":
-        return MPPIPlanner(2, horizon=3, population_size=2, n_iterations=1, temperature=1e-4)
-    return ICEMPlanner(2, horizon=3, population_size=2, n_elites=1, n_iterations=1)
+        return MPPIPlanner(2, MPPISettings(horizon=3, population_size=2, n_iterations=1, temperature=1e-4))
+    return ICEMPlanner(2, ICEMSettings(horizon=3, population_size=2, n_elites=1, n_iterations=1))
 
 
 @pytest.mark.parametrize("name", ["cem", "mppi", "icem"])
 def test_a_proposal_at_the_optimum_is_found_with_population_two(name):
     planner = tiny_planner(name)
-    assert planner.max_proposals() == 1
+    assert planner.settings.max_proposals() == 1
     score = RecordingScore(INSIDE_TARGETS)
-    action = planner.plan(th.zeros(2, 1), score, generator=seeded(), proposals=INSIDE_TARGETS[:, None].clone())
+    action, memory = planner.plan(th.zeros(2, 1), score, generator=seeded(), proposals=INSIDE_TARGETS[:, None].clone())
     th.testing.assert_close(action, INSIDE_TARGETS[:, 0], atol=1e-4, rtol=0.0)
-    th.testing.assert_close(planner.get_state()["2"][:, :-1], INSIDE_TARGETS[:, 1:], atol=1e-4, rtol=0.0)
+    th.testing.assert_close(memory["plan"][:, :-1], INSIDE_TARGETS[:, 1:], atol=1e-4, rtol=0.0)
     # Without the proposal, two candidates cannot find it.
-    other = tiny_planner(name).plan(th.zeros(2, 1), per_env_quadratic(INSIDE_TARGETS), generator=seeded())
+    other, _ = tiny_planner(name).plan(th.zeros(2, 1), per_env_quadratic(INSIDE_TARGETS), generator=seeded())
     assert (other - INSIDE_TARGETS[:, 0]).abs().max() > 0.1
 
 
@@ -547,7 +656,7 @@ def test_proposals_are_candidates_of_every_iteration_at_the_same_cost(name):
     assert len(score.seen) == 3
     sizes = [samples.shape[1] for samples, _ in score.seen]
     if name == "icem":
-        assert sizes == [planner.population(i) for i in range(3)]  # type: ignore[attr-defined]
+        assert sizes == [planner.settings.population(i) for i in range(3)]  # type: ignore[attr-defined]
     else:
         assert sizes == [12, 12, 12]
     for samples, _ in score.seen:
@@ -572,17 +681,18 @@ def test_bad_proposals_are_rejected(name):
     with pytest.raises(ValueError, match=r"proposals=.*NaN"):
         planner.plan(obs, score, proposals=th.full((2, 1, 3, 2), float("nan")))
     # No proposals (K = 0) is the plain planner.
-    empty = planner.plan(obs, score, generator=seeded(), proposals=th.zeros(2, 0, 3, 2))
-    planner.reset()
-    th.testing.assert_close(empty, planner.plan(obs, score, generator=seeded()), atol=0.0, rtol=0.0)
+    empty, empty_memory = planner.plan(obs, score, generator=seeded(), proposals=th.zeros(2, 0, 3, 2))
+    plain, plain_memory = planner.plan(obs, score, generator=seeded())
+    th.testing.assert_close(empty, plain, atol=0.0, rtol=0.0)
+    assert all(th.equal(empty_memory[key], plain_memory[key]) for key in plain_memory)
 
 
 def test_proposals_leave_the_plain_cem_untouched():
     # Without proposals CEM draws the same random numbers and gives the same plan as before the hook.
     score = quadratic_score(th.tensor([0.2, 0.4]))
     generator = seeded(3)
-    planner = CEMPlanner(2, horizon=3, population_size=16, n_elites=4, n_iterations=2)
-    action = planner.plan(th.zeros(2, 3), score, generator=generator)
+    planner = CEMPlanner(2, CEMSettings(horizon=3, population_size=16, n_elites=4, n_iterations=2))
+    action, memory = planner.plan(th.zeros(2, 3), score, generator=generator)
     reference = th.Generator().manual_seed(3)
     mean, std = th.zeros(2, 3, 2), th.full((2, 3, 2), 0.25)
     for _ in range(2):
@@ -592,7 +702,9 @@ def test_proposals_leave_the_plain_cem_untouched():
         elites = th.gather(samples, 1, elite_idx[:, :, None, None].expand(-1, -1, 3, 2))
         mean = 0.1 * mean + 0.9 * elites.mean(dim=1)
         std = (0.1 * std + 0.9 * elites.std(dim=1, unbiased=False)).clamp(min=0.05)
-    assert th.equal(action, mean[:, 0].clamp(-1.0, 1.0))
+    plan = mean.clamp(-1.0, 1.0)
+    assert th.equal(action, plan[:, 0])
+    assert th.equal(memory["plan"], th.cat([plan[:, 1:], th.zeros(2, 1, 2)], dim=1))
 
 
 # ------------------------------------------------------------------------ settings, registry
@@ -610,7 +722,7 @@ def test_proposals_leave_the_plain_cem_untouched():
         ({"temperature": float("inf")}, "temperature=inf"),
         ({"noise_std": 0.0}, r"noise_std=0\.0"),
         ({"noise_std": -0.3}, r"noise_std=-0\.3"),
-        ({"noise_std": [0.3]}, r"noise_std=\[0\.3\].*action_dim=2"),
+        ({"noise_std": [0.3]}, r"noise_std=\[0\.3\]: .*action_dim=2"),
         ({"noise_std": [0.3, 0.0]}, r"noise_std=\[0\.3, 0\.0\]"),
         ({"noise_std": "0.3"}, r"noise_std='0\.3'"),
         ({"smoothing": 1.0}, r"smoothing=1\.0"),
@@ -618,8 +730,9 @@ def test_proposals_leave_the_plain_cem_untouched():
     ],
 )
 def test_mppi_rejects_bad_settings(kwargs, match):
-    with pytest.raises(ValueError, match=match):
-        MPPIPlanner(2, **kwargs)
+    # The per-dimension noise_std=[0.3] only fails once the action size (2) is known: make_planner checks both.
+    with pytest.raises(ValueError, match=f"^{match}"):
+        make_planner("mppi", 2, **kwargs)
 
 
 @pytest.mark.parametrize(
@@ -641,12 +754,14 @@ def test_mppi_rejects_bad_settings(kwargs, match):
     ],
 )
 def test_icem_rejects_bad_settings(kwargs, match):
-    with pytest.raises(ValueError, match=match):
-        ICEMPlanner(2, **kwargs)
+    with pytest.raises(ValueError, match=f"^{match}: it must"):
+        ICEMSettings(**kwargs)
+    with pytest.raises(ValueError, match=f"^{match}: it must"):
+        planner_settings("icem", **kwargs)
 
 
 def test_mppi_noise_std_per_action_dimension():
-    planner = MPPIPlanner(2, horizon=40, population_size=2000, n_iterations=1, noise_std=[0.05, 0.2])
+    planner = MPPIPlanner(2, MPPISettings(horizon=40, population_size=2000, n_iterations=1, noise_std=[0.05, 0.2]))
     seen = []
 
     def score_fn(obs, actions):
@@ -660,19 +775,53 @@ def test_mppi_noise_std_per_action_dimension():
 
 @pytest.mark.parametrize("name", ["cem", "mppi", "icem"])
 def test_registry_and_settings_round_trip(name):
-    assert set(PLANNERS) == {"cem", "mppi", "icem"}
+    assert set(PLANNERS) == set(PLANNER_SETTINGS) == {"cem", "mppi", "icem"}
     planner = make_planner(name, 3, horizon=4, population_size=30)
     assert isinstance(planner, PLANNERS[name])
-    settings = planner.settings()
-    assert settings["horizon"] == 4 and settings["population_size"] == 30
-    assert PLANNERS[name](3, **settings).settings() == settings
-    check_planner_settings(name, **settings)
+    settings = planner.settings
+    assert isinstance(settings, PLANNER_SETTINGS[name]) and isinstance(settings, PlannerSettings)
+    assert settings.name == name
+    assert settings.horizon == 4 and settings.population_size == 30
+    as_dict = settings.as_dict()
+    assert as_dict["horizon"] == 4 and as_dict["population_size"] == 30
+    # The fields are the accepted keys, and the dict round-trips to equal settings.
+    assert list(as_dict) == PLANNER_SETTINGS[name].keys()
+    keys = PLANNER_SETTINGS[name].keys()
+    assert "horizon" in keys and "name" not in keys
+    assert planner_settings(name, **as_dict) == settings
+    assert PLANNERS[name](3, PLANNER_SETTINGS[name](**as_dict)).settings == settings
+    # Defaults are the planner's own.
+    assert planner_settings(name) == PLANNER_SETTINGS[name]()
+    # Frozen: a change is a new, validated object.
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        settings.horizon = 7
+    changed = settings.replace(horizon=7)
+    assert changed.horizon == 7 and settings.horizon == 4 and changed != settings
+    with pytest.raises(ValueError, match="horizon=0"):
+        settings.replace(horizon=0)
 
 
-def test_check_planner_settings_fits_per_dimension_settings():
-    check_planner_settings("mppi", noise_std=[0.1, 0.2, 0.3])  # any action size fits before the env is known
+@pytest.mark.parametrize("name", ["cem", "mppi", "icem"])
+def test_unknown_settings_are_rejected_with_the_accepted_keys(name):
+    with pytest.raises(ValueError, match=r"unknown .*\['horizn'\].*accepts.*'horizon'"):
+        planner_settings(name, horizn=3)
+    with pytest.raises(ValueError, match=r"\['horizn'\]"):
+        make_planner(name, 2, horizn=3)
+    other = "temperature" if name != "mppi" else "n_elites"  # a key of another planner
+    with pytest.raises(ValueError, match=f"'{other}'"):
+        planner_settings(name, **{other: 1})
+
+
+def test_planner_settings_fit_per_dimension_settings():
+    settings = planner_settings("mppi", noise_std=[0.1, 0.2, 0.3])  # any action size fits before the env is known
+    assert settings.noise_std == (0.1, 0.2, 0.3)  # stored as a tuple: hashable and frozen
+    assert hash(settings) == hash(planner_settings("mppi", noise_std=(0.1, 0.2, 0.3)))
+    assert make_planner(settings, 3).settings == settings
+    with pytest.raises(ValueError, match=r"noise_std=\[0\.1, 0\.2, 0\.3\]: .*action_dim=2"):
+        make_planner(settings, 2)
     with pytest.raises(ValueError, match=r"noise_std=\[0\.1, -0\.2\]"):
-        check_planner_settings("mppi", noise_std=[0.1, -0.2])
+        planner_settings("mppi", noise_std=[0.1, -0.2])
     with pytest.raises(ValueError, match="planner='pets'"):
-        check_planner_settings("pets")
-    assert math.isclose(ICEMPlanner(1).settings()["noise_beta"], 2.0)
+        planner_settings("pets")
+    assert ICEMSettings().noise_beta == 2.0
+    assert planner_settings("icem").noise_beta == 2.0

@@ -1,11 +1,20 @@
-"""Trajectory scoring: closed-form objectives, terminations, and batches of envs planned together."""
+"""
+The imagined rollout: closed-form objectives, terminations, particles and the uncertainty penalty
+(from the dynamics model), action sources (fixed sequences or a policy), and batches of envs
+planned together.
+"""
+
+from collections.abc import Callable
 
 import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
 
-from sb3_dvpmc.common.scoring import TrajectoryScorer
+from sb3_dvpmc.common.ensemble import check_ensemble_settings, make_dynamics
+from sb3_dvpmc.common.models import DynamicsModel
+from sb3_dvpmc.common.planners import planner_settings
+from sb3_dvpmc.common.rollout import ImaginedRollout
 from sb3_dvpmc.dvpmc.policies import DVPMCPolicy
 
 GAMMA = 0.9
@@ -24,7 +33,44 @@ def value(obs):
     return 3.0 * obs[:, 0] - 1.0
 
 
-def rollout(s0: float, actions: list[float]):
+class ToyDynamics(DynamicsModel):
+    """
+    A hand-written dynamics model: ``step`` (default s' = s + a) as its deterministic prediction,
+    ``n_particles`` and ``uncertainty_penalty`` as given, and particles moved by ``factory(rows)``
+    (``None``: every row by ``step``). Records the arguments of every :meth:`propagator` call.
+    """
+
+    def __init__(
+        self,
+        step: Callable[[th.Tensor, th.Tensor], th.Tensor] = dynamics,
+        n_particles: int = 1,
+        uncertainty_penalty: float = 0.0,
+        factory: Callable[[int], Callable[[th.Tensor, th.Tensor], th.Tensor]] | None = None,
+        obs_dim: int = 1,
+        action_dim: int = 1,
+    ) -> None:
+        super().__init__(obs_dim, action_dim)
+        self.step = step
+        self.n_particles = n_particles
+        self.uncertainty_penalty = uncertainty_penalty
+        self.factory = factory
+        self.propagator_calls: list[tuple[int, th.Generator | None]] = []
+
+    def forward(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
+        return self.step(obs, action)
+
+    def predict_normalized(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
+        return self.delta_normalizer.normalize(self.step(obs, action) - obs)
+
+    def loss(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        return th.mean((self.predict_normalized(obs, action) - self.target(obs, next_obs)) ** 2)
+
+    def propagator(self, batch_size: int, generator: th.Generator | None = None):
+        self.propagator_calls.append((batch_size, generator))
+        return self.step if self.factory is None else self.factory(batch_size)
+
+
+def hand_rollout(s0: float, actions: list[float]):
     """Imagined states s_0..s_H and rewards r_0..r_{H-1} of the hand-made models, in plain Python."""
     states, rewards = [s0], []
     for a in actions:
@@ -34,29 +80,48 @@ def rollout(s0: float, actions: list[float]):
     return states, rewards
 
 
-def score(scorer: TrajectoryScorer, s0: float, actions: list[float]) -> float:
+def score(rollout: ImaginedRollout, s0: float, actions: list[float]) -> float:
     obs = th.tensor([[s0]])
     acts = th.tensor(actions, dtype=th.float32).reshape(1, 1, len(actions), 1)
-    out = scorer(obs, acts)
+    out = rollout.score(obs, acts)
     assert out.shape == (1, 1)
     return out.item()
 
 
+def make_rollout(value_fn, reward_fn, termination_fn, objective, gamma=GAMMA, how="model", **model_kwargs) -> ImaginedRollout:
+    """The hand-made dynamics as a learned model (``how="model"``) or as a known ``dynamics_fn``."""
+    known = dynamics if how == "dynamics_fn" else None
+    model = ToyDynamics(**model_kwargs)
+    return ImaginedRollout(model, value_fn, reward_fn, termination_fn, objective, gamma, dynamics_fn=known)
+
+
+HOW = ["model", "dynamics_fn"]
+
+
+@pytest.mark.parametrize("how", HOW)
 @pytest.mark.parametrize("actions", [[0.5, -0.2, 1.0, 0.3], [-1.0, -1.0], [0.7]])
-def test_reward_value_is_discounted_return_plus_terminal_value(actions):
-    scorer = TrajectoryScorer(dynamics, value, reward, None, "reward_value", GAMMA)
-    states, rewards = rollout(0.4, actions)
+def test_reward_value_is_discounted_return_plus_terminal_value(actions, how):
+    rollout = make_rollout(value, reward, None, "reward_value", how=how)
+    states, rewards = hand_rollout(0.4, actions)
     horizon = len(actions)
     expected = sum(GAMMA**t * r for t, r in enumerate(rewards)) + GAMMA**horizon * (3.0 * states[-1] - 1.0)
-    assert score(scorer, 0.4, actions) == pytest.approx(expected, rel=1e-5)
+    assert score(rollout, 0.4, actions) == pytest.approx(expected, rel=1e-5)
 
 
+def test_reward_value_without_value_fn_has_terminal_value_zero():
+    actions = [0.5, -0.2, 1.0]
+    rollout = make_rollout(None, reward, None, "reward_value")
+    _, rewards = hand_rollout(0.4, actions)
+    assert score(rollout, 0.4, actions) == pytest.approx(sum(GAMMA**t * r for t, r in enumerate(rewards)), rel=1e-5)
+
+
+@pytest.mark.parametrize("how", HOW)
 @pytest.mark.parametrize("actions", [[0.5, -0.2, 1.0, 0.3], [-1.0, -1.0], [0.7]])
-def test_value_objective_is_discounted_sum_of_values(actions):
-    scorer = TrajectoryScorer(dynamics, value, None, None, "value", GAMMA)
-    states, _ = rollout(0.4, actions)
+def test_value_objective_is_discounted_sum_of_values(actions, how):
+    rollout = make_rollout(value, None, None, "value", how=how)
+    states, _ = hand_rollout(0.4, actions)
     expected = sum(GAMMA ** (t - 1) * (3.0 * states[t] - 1.0) for t in range(1, len(actions) + 1))
-    assert score(scorer, 0.4, actions) == pytest.approx(expected, rel=1e-5)
+    assert score(rollout, 0.4, actions) == pytest.approx(expected, rel=1e-5)
 
 
 def terminate_at_or_above(threshold: float):
@@ -70,22 +135,22 @@ def terminate_at_or_above(threshold: float):
 def test_certain_termination_at_step_k_zeroes_everything_after(k):
     # Actions of 1 from s_0 = 0 reach s_t = t, so reaching s_k terminates with probability 1.
     horizon = 5
-    scorer = TrajectoryScorer(dynamics, value, reward, terminate_at_or_above(k - 0.5), "reward_value", GAMMA)
+    rollout = make_rollout(value, reward, terminate_at_or_above(k - 0.5), "reward_value")
     actions = [1.0] * horizon
-    states, rewards = rollout(0.0, actions)
+    states, rewards = hand_rollout(0.0, actions)
     # The reward of the terminating transition counts; later rewards and the terminal value do not.
     expected = sum(GAMMA**t * rewards[t] for t in range(k))
-    assert score(scorer, 0.0, actions) == pytest.approx(expected, rel=1e-5)
+    assert score(rollout, 0.0, actions) == pytest.approx(expected, rel=1e-5)
     # Whatever happens after the termination (even moving back out of the terminal region) is ignored.
     for tail in ([-1.0] * (horizon - k), [0.3] * (horizon - k)):
-        assert score(scorer, 0.0, actions[:k] + tail) == pytest.approx(expected, rel=1e-5)
+        assert score(rollout, 0.0, actions[:k] + tail) == pytest.approx(expected, rel=1e-5)
     # Without the termination the same trajectory scores differently.
-    plain = TrajectoryScorer(dynamics, value, reward, None, "reward_value", GAMMA)
+    plain = make_rollout(value, reward, None, "reward_value")
     assert abs(score(plain, 0.0, actions) - expected) > 1.0
 
-    value_scorer = TrajectoryScorer(dynamics, value, None, terminate_at_or_above(k - 0.5), "value", GAMMA)
+    value_rollout = make_rollout(value, None, terminate_at_or_above(k - 0.5), "value")
     expected_value = sum(GAMMA ** (t - 1) * (3.0 * states[t] - 1.0) for t in range(1, k))
-    assert score(value_scorer, 0.0, actions) == pytest.approx(expected_value, rel=1e-5, abs=1e-6)
+    assert score(value_rollout, 0.0, actions) == pytest.approx(expected_value, rel=1e-5, abs=1e-6)
 
 
 def test_termination_probabilities_discount_survival():
@@ -95,21 +160,114 @@ def test_termination_probabilities_discount_survival():
         return th.full((obs.shape[0],), p)
 
     actions = [0.5, -0.3, 0.8]
-    states, rewards = rollout(0.2, actions)
+    states, rewards = hand_rollout(0.2, actions)
     alive = [(1.0 - p) ** t for t in range(len(actions) + 1)]
-    scorer = TrajectoryScorer(dynamics, value, reward, termination, "reward_value", GAMMA)
+    rollout = make_rollout(value, reward, termination, "reward_value")
     expected = sum(GAMMA**t * alive[t] * rewards[t] for t in range(3)) + GAMMA**3 * alive[3] * (3.0 * states[3] - 1.0)
-    assert score(scorer, 0.2, actions) == pytest.approx(expected, rel=1e-5)
-    scorer = TrajectoryScorer(dynamics, value, None, termination, "value", GAMMA)
+    assert score(rollout, 0.2, actions) == pytest.approx(expected, rel=1e-5)
+    rollout = make_rollout(value, None, termination, "value")
     expected = sum(GAMMA ** (t - 1) * alive[t] * (3.0 * states[t] - 1.0) for t in range(1, 4))
-    assert score(scorer, 0.2, actions) == pytest.approx(expected, rel=1e-5)
+    assert score(rollout, 0.2, actions) == pytest.approx(expected, rel=1e-5)
 
 
-def test_scorer_rejects_bad_objectives():
+def test_rollout_rejects_bad_objectives_and_missing_models():
     with pytest.raises(ValueError, match="objective='return'"):
-        TrajectoryScorer(dynamics, value, reward, None, "return", GAMMA)
+        make_rollout(value, reward, None, "return")
+    obs, actions = th.zeros(1, 1), th.zeros(1, 2, 3, 1)
+    # A score needs the models of its objective ...
+    no_reward = make_rollout(value, None, None, "reward_value")
     with pytest.raises(ValueError, match="reward_value"):
-        TrajectoryScorer(dynamics, value, None, None, "reward_value", GAMMA)
+        no_reward.score(obs, actions)
+    no_value = make_rollout(None, None, None, "value")
+    with pytest.raises(ValueError, match="objective='value' needs a value function"):
+        no_value.score(obs, actions)
+    # ... imagining without a score does not.
+    for rollout in (no_reward, no_value):
+        imagined = rollout(obs, actions=actions, score=False, keep_states=True)
+        assert imagined.scores is None and imagined.states is not None
+    # Exactly one action source.
+    rollout = make_rollout(value, reward, None, "reward_value")
+    with pytest.raises(ValueError, match="exactly one action source"):
+        rollout(obs)
+    with pytest.raises(ValueError, match="exactly one action source"):
+        rollout(obs, actions=actions, policy=lambda step, states: th.zeros(states.shape[0], 1))
+
+
+# ------------------------------------------------------------------ action sources and imagined states
+
+
+def test_keep_states_returns_the_imagined_states():
+    actions = [[0.5, -0.2, 1.0], [-1.0, 0.3, 0.3]]
+    rollout = make_rollout(value, reward, None, "reward_value")
+    obs = th.tensor([[0.4], [-0.6]])
+    acts = th.tensor([actions, list(reversed(actions))]).unsqueeze(-1)  # (2 envs, 2 sequences, 3 steps, 1)
+    imagined = rollout(obs, actions=acts, keep_states=True)
+    assert imagined.actions is acts
+    assert imagined.states.shape == (2, 2, 4, 1)
+    assert imagined.scores.shape == (2, 2)
+    for env in range(2):
+        for seq in range(2):
+            sequence = acts[env, seq, :, 0].tolist()
+            states, _ = hand_rollout(obs[env, 0].item(), sequence)
+            th.testing.assert_close(imagined.states[env, seq, :, 0], th.tensor(states))
+            assert imagined.scores[env, seq].item() == pytest.approx(score(rollout, obs[env, 0].item(), sequence), rel=1e-5)
+    assert rollout(obs, actions=acts).states is None  # only on request
+
+
+def test_policy_source_rolls_the_policys_actions():
+    # a_t = -0.5 s_t + 0.1 t: from s_0 the actions (and states) follow in closed form.
+    calls = []
+
+    def policy(step: int, states: th.Tensor) -> th.Tensor:
+        calls.append((step, states.clone()))
+        return -0.5 * states + 0.1 * step
+
+    rollout = make_rollout(value, reward, None, "reward_value")
+    obs = th.tensor([[1.0], [-2.0]])
+    imagined = rollout(obs, policy=policy, n_sequences=3, horizon=4, keep_states=True)
+    assert imagined.actions.shape == (2, 3, 4, 1)
+    assert imagined.states.shape == (2, 3, 5, 1)
+    assert [step for step, _ in calls] == [0, 1, 2, 3]
+    assert all(states.shape == (2 * 3, 1) for _, states in calls)  # env-major, then sequence
+    for env, s0 in enumerate([1.0, -2.0]):
+        s, expected_actions, expected_states = s0, [], [s0]
+        for t in range(4):
+            a = -0.5 * s + 0.1 * t
+            expected_actions.append(a)
+            s = s + a
+            expected_states.append(s)
+        for seq in range(3):
+            th.testing.assert_close(imagined.actions[env, seq, :, 0], th.tensor(expected_actions))
+            th.testing.assert_close(imagined.states[env, seq, :, 0], th.tensor(expected_states))
+    # Its scores are those of its actions as a fixed sequence.
+    th.testing.assert_close(imagined.scores, rollout.score(obs, imagined.actions))
+
+
+def test_policy_source_sees_the_mean_over_particles():
+    # Particle k moves by a * (1 + k): the policy sees the mean state, s + 2.5 a for 4 particles.
+    n_particles = 4
+
+    def factory(batch_size: int):
+        gain = 1.0 + (th.arange(batch_size) % n_particles).float()
+
+        def fn(obs, action):
+            return obs + gain.unsqueeze(-1) * action
+
+        return fn
+
+    seen = []
+
+    def policy(step: int, states: th.Tensor) -> th.Tensor:
+        seen.append(states.clone())
+        return th.ones(states.shape[0], 1)
+
+    rollout = make_rollout(value, reward, None, "reward_value", n_particles=n_particles, factory=factory)
+    imagined = rollout(th.tensor([[0.0], [1.0]]), policy=policy, n_sequences=2, horizon=3, keep_states=True, score=False)
+    assert all(states.shape == (2 * 2, 1) for states in seen)
+    th.testing.assert_close(seen[1][:, 0], th.tensor([2.5, 2.5, 3.5, 3.5]))
+    th.testing.assert_close(seen[2][:, 0], th.tensor([5.0, 5.0, 6.0, 6.0]))
+    expected = th.tensor([0.0, 2.5, 5.0, 7.5]) + th.tensor([0.0, 1.0])[:, None, None]  # (2 envs, 1, 4 steps)
+    th.testing.assert_close(imagined.states[:, :, :, 0], expected.expand(2, 2, 4))
 
 
 # ------------------------------------------------------------------ batches of envs vs one env alone
@@ -133,26 +291,26 @@ def make_policy(objective: str = "reward_value", **kwargs) -> DVPMCPolicy:
 @pytest.mark.parametrize("objective", ["reward_value", "value"])
 @pytest.mark.parametrize("with_termination", [False, True])
 def test_scores_of_a_batch_equal_scores_of_each_env_alone(objective, with_termination):
-    policy = make_policy(objective, planner_kwargs={"horizon": 4})
+    policy = make_policy(objective, planner=planner_settings("cem", horizon=4))
     policy.set_training_mode(False)
     rng = np.random.default_rng(0)
     policy.dynamics.obs_normalizer.set_from_data(rng.normal(size=(100, 3)))
     policy.dynamics.delta_normalizer.set_from_data(0.1 * rng.normal(size=(100, 3)))
     if with_termination:
         policy.termination_seen.fill_(True)
-    scorer = policy.make_scorer()
-    assert (scorer.termination_fn is not None) == with_termination
+    rollout = policy.make_rollout()
+    assert (rollout.termination_fn is not None) == with_termination
     gen = th.Generator().manual_seed(1)
     obs = th.randn(3, 3, generator=gen)
     actions = th.rand(3, 20, 4, 2, generator=gen) * 2 - 1
     with th.no_grad():
-        batch = scorer(obs, actions)
-        alone = th.cat([scorer(obs[i : i + 1], actions[i : i + 1]) for i in range(3)])
+        batch = rollout.score(obs, actions)
+        alone = th.cat([rollout.score(obs[i : i + 1], actions[i : i + 1]) for i in range(3)])
     assert batch.shape == (3, 20)
     th.testing.assert_close(batch, alone, atol=1e-5, rtol=1e-5)
     # The envs really differ: scoring env 0's sequences from env 1's state changes the scores.
     with th.no_grad():
-        swapped = scorer(obs[1:2], actions[0:1])
+        swapped = rollout.score(obs[1:2], actions[0:1])
     assert not th.allclose(swapped, batch[0:1], atol=1e-3)
 
 
@@ -170,7 +328,7 @@ def test_planning_a_batch_gives_each_env_its_own_plan():
         "reward_value",
         reward_fn=reward_fn,
         learn_termination=False,
-        planner_kwargs={"horizon": 2, "population_size": 400, "n_elites": 40, "n_iterations": 8},
+        planner=planner_settings("cem", horizon=2, population_size=400, n_elites=40, n_iterations=8),
     )
     with th.no_grad():
         policy.value.net[-1].weight.zero_()
@@ -179,12 +337,12 @@ def test_planning_a_batch_gives_each_env_its_own_plan():
     targets = target_of(th.as_tensor(obs)).numpy()
     assert np.abs(targets[:, None] - targets[None]).max() > 1.0  # the envs want different actions
 
-    batch_actions, _ = policy.predict(obs, deterministic=True)
+    batch_actions, state = policy.predict(obs, deterministic=True)
     assert batch_actions.shape == (3, 2)
+    assert isinstance(state, tuple) and len(state) == 1 and state[0].shape == (3, 2, 2)  # the warm start of each env
     alone = []
     for i in range(3):
-        policy.planner.reset()  # each env alone starts without a warm start, as the batch did
-        action, _ = policy.predict(obs[i : i + 1], deterministic=True)
+        action, _ = policy.predict(obs[i : i + 1], state=None, deterministic=True)  # each env alone starts afresh
         alone.append(action[0])
     alone_actions = np.stack(alone)
     np.testing.assert_allclose(batch_actions, targets, atol=0.1)
@@ -199,94 +357,97 @@ def test_known_termination_fn_gets_env_scale_actions():
         seen.append(action.clone())
         return th.zeros(obs.shape[0], dtype=th.bool)
 
-    policy = make_policy("value", termination_fn=termination_fn, planner_kwargs={"horizon": 1})
+    policy = make_policy("value", termination_fn=termination_fn, planner=planner_settings("cem", horizon=1))
     assert policy.termination_model is None
-    scorer = policy.make_scorer()
+    rollout = policy.make_rollout()
     scaled = th.tensor([[[[-1.0, 1.0]], [[0.0, 0.5]]]])  # (1 env, 2 sequences, horizon 1, 2)
     with th.no_grad():
-        scorer(th.zeros(1, 3), scaled)
+        rollout.score(th.zeros(1, 3), scaled)
     th.testing.assert_close(seen[0], th.tensor([[-2.0, 2.0], [0.0, 1.0]]))
 
 
 def test_untrained_termination_model_is_not_used():
     policy = make_policy()
     assert policy.termination_model is not None
-    assert policy.make_scorer().termination_fn is None
+    assert policy.make_rollout().termination_fn is None
     policy.termination_seen.fill_(True)
-    assert policy.make_scorer().termination_fn is not None
+    assert policy.make_rollout().termination_fn is not None
 
 
 def test_deterministic_planning_uses_planner_seed_not_global_rng():
-    policy = make_policy(planner_kwargs={"horizon": 3, "population_size": 16, "n_elites": 4})
+    policy = make_policy(planner=planner_settings("cem", horizon=3, population_size=16, n_elites=4))
     policy.set_training_mode(False)
     obs = np.array([[0.5, -1.0, 2.0], [1.0, 1.0, -1.0]], dtype=np.float32)
 
     def plan(seed: int, global_seed: int) -> np.ndarray:
-        policy.planner.reset()
         policy.planner_seed = seed
         th.manual_seed(global_seed)
-        return policy.predict(obs, deterministic=True)[0]
+        return policy.predict(obs, state=None, deterministic=True)[0]
 
     np.testing.assert_array_equal(plan(3, global_seed=0), plan(3, global_seed=1))
     assert not np.allclose(plan(3, global_seed=0), plan(4, global_seed=0))
     # Stochastic planning draws from the global generator instead.
-    policy.planner.reset()
     th.manual_seed(5)
-    first = policy.predict(obs)[0]
-    policy.planner.reset()
+    first = policy.predict(obs, state=None)[0]
     th.manual_seed(5)
-    np.testing.assert_array_equal(first, policy.predict(obs)[0])
-    policy.planner.reset()
-    assert not np.allclose(first, policy.predict(obs)[0])
+    np.testing.assert_array_equal(first, policy.predict(obs, state=None)[0])
+    assert not np.allclose(first, policy.predict(obs, state=None)[0])
 
 
 # ------------------------------------------------------------------ particles and the uncertainty penalty
 
 
-def legacy_score(scorer: TrajectoryScorer, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+def legacy_score(rollout: ImaginedRollout, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
     """The single-trajectory scorer as it was before particles existed, step for step."""
     n_envs, population, horizon, action_dim = actions.shape
     batch = n_envs * population
     state = obs.unsqueeze(1).expand(n_envs, population, obs.shape[-1]).reshape(batch, obs.shape[-1])
     actions = actions.reshape(batch, horizon, action_dim)
+    reward_fn, value_fn = rollout.reward_fn, rollout.value_fn
+    assert value_fn is not None and (reward_fn is not None or rollout.objective == "value")
     alive = th.ones(batch)
     score = th.zeros(batch)
     discount = 1.0
     for t in range(horizon):
         action = actions[:, t]
-        next_state = scorer.dynamics_fn(state, action)
-        if scorer.objective == "reward_value":
-            score = score + discount * alive * scorer.reward_fn(state, action, next_state)
-        if scorer.termination_fn is not None:
-            alive = alive * (1.0 - scorer.termination_fn(state, action, next_state).float().clamp(0.0, 1.0))
-        if scorer.objective == "value":
-            score = score + discount * alive * scorer.value_fn(next_state)
-        discount *= scorer.gamma
+        next_state = rollout.dynamics(state, action)
+        if rollout.objective == "reward_value":
+            score = score + discount * alive * reward_fn(state, action, next_state)  # type: ignore[misc]
+        if rollout.termination_fn is not None:
+            alive = alive * (1.0 - rollout.termination_fn(state, action, next_state).float().clamp(0.0, 1.0))
+        if rollout.objective == "value":
+            score = score + discount * alive * value_fn(next_state)
+        discount *= rollout.gamma
         state = next_state
-    if scorer.objective == "reward_value":
-        score = score + discount * alive * scorer.value_fn(state)
+    if rollout.objective == "reward_value":
+        score = score + discount * alive * value_fn(state)
     return score.reshape(n_envs, population)
 
 
 @pytest.mark.parametrize("objective", ["reward_value", "value"])
 def test_one_particle_without_penalty_is_bit_identical_to_the_old_scorer(objective):
-    policy = make_policy(objective, planner_kwargs={"horizon": 4})
+    policy = make_policy(objective, planner=planner_settings("cem", horizon=4))
     policy.set_training_mode(False)
     rng = np.random.default_rng(0)
     policy.dynamics.obs_normalizer.set_from_data(rng.normal(size=(100, 3)))
     policy.dynamics.delta_normalizer.set_from_data(0.1 * rng.normal(size=(100, 3)))
     policy.termination_seen.fill_(True)
-    scorer = policy.make_scorer()
-    assert scorer.n_particles == 1 and scorer.uncertainty_penalty == 0.0 and scorer.propagator is None
+    rollout = policy.make_rollout()
+    assert rollout.dynamics is policy.dynamics and rollout.dynamics_fn is None
+    assert rollout.n_particles == 1 and policy.dynamics.uncertainty_penalty == 0.0
+    assert policy.dynamics.propagator(8) is None  # the deterministic model moves every row by its own prediction
     gen = th.Generator().manual_seed(1)
     obs, actions = th.randn(2, 3, generator=gen), th.rand(2, 16, 4, 2, generator=gen) * 2 - 1
     with th.no_grad():
-        assert th.equal(scorer(obs, actions), legacy_score(scorer, obs, actions))
+        assert th.equal(rollout.score(obs, actions), legacy_score(rollout, obs, actions))
         # Identical particles of a deterministic model: the mean is the single score, the std zero.
-        many = TrajectoryScorer(
-            scorer.dynamics_fn, scorer.value_fn, scorer.reward_fn, scorer.termination_fn, objective, scorer.gamma, 5, 2.0
+        particles = ToyDynamics(policy.dynamics, n_particles=5, uncertainty_penalty=2.0, obs_dim=3, action_dim=2)
+        many = ImaginedRollout(
+            particles, rollout.value_fn, rollout.reward_fn, rollout.termination_fn, objective, rollout.gamma
         )
-        th.testing.assert_close(many(obs, actions), scorer(obs, actions))
+        assert many.n_particles == 5
+        th.testing.assert_close(many.score(obs, actions), rollout.score(obs, actions))
+        assert particles.propagator_calls == [(2 * 16 * 5, None)]
 
 
 def spread_propagator(n_particles: int):
@@ -304,33 +465,72 @@ def spread_propagator(n_particles: int):
     return factory
 
 
+def reward_of_state(obs, action, next_obs):
+    return next_obs[:, 0]
+
+
+def zero_value(obs):
+    return th.zeros(obs.shape[0])
+
+
+def spread_rollout(lam: float, n_particles: int = 4, **kwargs) -> ImaginedRollout:
+    model = ToyDynamics(n_particles=n_particles, uncertainty_penalty=lam, factory=spread_propagator(n_particles))
+    return ImaginedRollout(model, zero_value, reward_of_state, None, "reward_value", 1.0, **kwargs)
+
+
+#: Sequence 0 moves (particles spread out), sequence 1 stays (particles agree); both from s = 0.
+SPREAD_ACTIONS = th.tensor([[[[1.0], [1.0]], [[0.0], [0.0]]]])
+
+
 def test_penalty_lowers_sequences_whose_particles_disagree():
     n_particles, penalty = 4, 0.7
-
-    def reward_of_state(obs, action, next_obs):
-        return next_obs[:, 0]
-
-    def zero_value(obs):
-        return th.zeros(obs.shape[0])
-
-    def make(lam: float) -> TrajectoryScorer:
-        return TrajectoryScorer(
-            dynamics, zero_value, reward_of_state, None, "reward_value", 1.0, n_particles, lam, spread_propagator(n_particles)
-        )
-
-    # Sequence 0 moves (particles spread out), sequence 1 stays (particles agree); both from s = 0.
-    actions = th.tensor([[[[1.0], [1.0]], [[0.0], [0.0]]]])
     obs = th.zeros(1, 1)
     offsets = th.linspace(-1.0, 1.0, n_particles)
     returns = (1.0 + offsets) + 2.0 * (1.0 + offsets)  # s_1 + s_2 per particle
     with th.no_grad():
-        plain, penalised = make(0.0)(obs, actions), make(penalty)(obs, actions)
+        plain, penalised = spread_rollout(0.0).score(obs, SPREAD_ACTIONS), spread_rollout(penalty).score(obs, SPREAD_ACTIONS)
     assert plain.shape == penalised.shape == (1, 2)
     th.testing.assert_close(plain[0], th.stack([returns.mean(), th.tensor(0.0)]))
     expected = returns.mean() - penalty * returns.std(correction=0)
     th.testing.assert_close(penalised[0, 0], expected)
     th.testing.assert_close(penalised[0, 1], th.tensor(0.0))
     assert penalised[0, 0] < plain[0, 0]
+
+
+def test_without_particles_or_with_a_known_dynamics_fn_there_is_no_penalty():
+    obs = th.zeros(1, 1)
+    # particles=False: one trajectory per sequence (2 rows) by the model's deterministic prediction s' = s + a.
+    rollout = spread_rollout(0.7)
+    rows = []
+
+    def step(obs, action):
+        rows.append(obs.shape[0])
+        return obs + action
+
+    rollout.dynamics.step = step
+    single = rollout(obs, actions=SPREAD_ACTIONS, particles=False).scores
+    th.testing.assert_close(single, th.tensor([[1.0 + 2.0, 0.0]]))
+    assert rows == [2, 2]
+    assert rollout.dynamics.propagator_calls == []
+    # A known dynamics_fn replaces the model: no particles, no penalty, no propagator.
+    known = spread_rollout(0.7, dynamics_fn=lambda obs, action: obs + 2.0 * action)
+    assert known.n_particles == 1
+    th.testing.assert_close(known.score(obs, SPREAD_ACTIONS), th.tensor([[2.0 + 4.0, 0.0]]))
+    assert known.dynamics.propagator_calls == []
+
+
+def test_the_model_gets_the_generator_of_the_rollout_or_of_the_call():
+    obs = th.zeros(2, 1)
+    actions = th.zeros(2, 3, 2, 1)
+    rollout = spread_rollout(0.0)
+    rollout.score(obs, actions)
+    own = th.Generator().manual_seed(0)
+    rollout.generator = own
+    rollout.score(obs, actions)
+    passed = th.Generator().manual_seed(1)
+    rollout(obs, actions=actions, generator=passed)
+    rows = 2 * 3 * 4
+    assert rollout.dynamics.propagator_calls == [(rows, None), (rows, own), (rows, passed)]
 
 
 def test_termination_is_weighted_per_particle():
@@ -344,29 +544,46 @@ def test_termination_is_weighted_per_particle():
         return fn
 
     actions = [1.0, 1.0, 1.0]
-    scorer = TrajectoryScorer(
-        dynamics, value, reward, terminate_at_or_above(0.5), "reward_value", GAMMA, n_particles=2, propagator=factory
-    )
-    _, rewards_up = rollout(0.0, actions)
+    rollout = make_rollout(value, reward, terminate_at_or_above(0.5), "reward_value", n_particles=2, factory=factory)
+    _, rewards_up = hand_rollout(0.0, actions)
     # The falling particle moves by -a but its reward still sees the action a = 1.
     states_down = [0.0, -1.0, -2.0, -3.0]
     rewards_down = [states_down[t] + 2.0 + states_down[t + 1] ** 2 / 10.0 for t in range(3)]
     up = rewards_up[0]  # terminates on its first transition
     down = sum(GAMMA**t * r for t, r in enumerate(rewards_down)) + GAMMA**3 * (3.0 * states_down[-1] - 1.0)
-    assert score(scorer, 0.0, actions) == pytest.approx((up + down) / 2.0, rel=1e-5)
+    assert score(rollout, 0.0, actions) == pytest.approx((up + down) / 2.0, rel=1e-5)
 
 
-def test_scorer_rejects_bad_particle_settings():
-    with pytest.raises(ValueError, match="n_particles=0"):
-        TrajectoryScorer(dynamics, value, reward, None, "reward_value", GAMMA, n_particles=0)
-    with pytest.raises(ValueError, match="uncertainty_penalty=-1"):
-        TrajectoryScorer(dynamics, value, reward, None, "reward_value", GAMMA, uncertainty_penalty=-1.0)
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"n_particles": 0}, r"n_particles=0: it must be an integer >= 1"),
+        ({"n_particles": 2.5}, r"n_particles=2\.5"),
+        ({"uncertainty_penalty": -1.0}, r"uncertainty_penalty=-1\.0: it must be a finite number >= 0"),
+        ({"uncertainty_penalty": float("inf")}, "uncertainty_penalty=inf"),
+    ],
+)
+def test_bad_particle_settings_are_rejected_by_the_ensemble_settings(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        check_ensemble_settings("ensemble", kwargs)
+    with pytest.raises(ValueError, match=match):
+        make_dynamics("ensemble", 3, 2, [8], ensemble_kwargs=kwargs)
+    with pytest.raises(ValueError, match=match):
+        make_policy(dynamics_model="ensemble", ensemble_kwargs=kwargs)
+
+
+def test_particle_settings_reach_the_rollout_through_the_model():
+    ensemble_kwargs = {"n_members": 2, "n_particles": 6, "uncertainty_penalty": 0.5}
+    policy = make_policy(dynamics_model="ensemble", ensemble_kwargs=ensemble_kwargs)
+    assert policy.dynamics.n_particles == 6 and policy.dynamics.uncertainty_penalty == 0.5
+    assert policy.make_rollout().n_particles == 6
+    assert make_policy().make_rollout().n_particles == 1  # the deterministic model: one particle
 
 
 @pytest.mark.parametrize("propagation", ["ts1", "tsinf", "mean"])
-def test_ensemble_scorer_is_batched_and_reproducible_with_a_generator(propagation):
+def test_ensemble_rollout_is_batched_and_reproducible_with_a_generator(propagation):
     policy = make_policy(
-        planner_kwargs={"horizon": 3},
+        planner=planner_settings("cem", horizon=3),
         dynamics_model="ensemble",
         ensemble_kwargs={"n_members": 3, "n_particles": 6, "propagation": propagation, "uncertainty_penalty": 0.5},
     )
@@ -379,16 +596,33 @@ def test_ensemble_scorer_is_batched_and_reproducible_with_a_generator(propagatio
         return original(obs, action)
 
     policy.dynamics.member_forward = counting
+
+    def scores(seed: int) -> th.Tensor:
+        rollout = policy.make_rollout()
+        rollout.generator = th.Generator().manual_seed(seed)
+        return rollout.score(obs, actions)
+
     obs = th.randn(2, 3)
     actions = th.rand(2, 10, 3, 2) * 2 - 1
     with th.no_grad():
-        first = policy.make_scorer(generator=th.Generator().manual_seed(0))(obs, actions)
-        second = policy.make_scorer(generator=th.Generator().manual_seed(0))(obs, actions)
-        other = policy.make_scorer(generator=th.Generator().manual_seed(1))(obs, actions)
+        first = scores(0)
+        second = scores(0)
+        other = scores(1)
+        # A generator passed to the call does the same as the rollout's own.
+        passed = policy.make_rollout()(obs, actions=actions, generator=th.Generator().manual_seed(0)).scores
     assert first.shape == (2, 10) and th.isfinite(first).all()
-    assert len(calls) == 3 * 3  # one batched model call per horizon step
+    assert len(calls) == 4 * 3  # one batched model call per horizon step
     rows = 2 * 10 * 6
     expected_shape = (3, rows) if propagation == "mean" else (3, rows // 3)
     assert all(tuple(shape[:2]) == expected_shape for shape in calls)
     th.testing.assert_close(first, second)
+    th.testing.assert_close(passed, first)
     assert th.allclose(first, other) == (propagation == "mean")
+    # The model's penalty is applied: the particles' spread lowers every score (except "mean", whose particles agree).
+    policy.dynamics.uncertainty_penalty = 0.0
+    with th.no_grad():
+        plain = scores(0)
+    if propagation == "mean":
+        th.testing.assert_close(plain, first)
+    else:
+        assert (plain > first).all()

@@ -155,6 +155,8 @@ class ProbabilisticEnsemble(DynamicsModel):
         super().__init__(obs_dim, action_dim, fixed_dim)
         if n_members < 1:
             raise ValueError(f"Invalid n_members={n_members!r}: it must be an integer >= 1")
+        planning = dict(n_particles=n_particles, propagation=propagation, uncertainty_penalty=uncertainty_penalty)
+        check_ensemble_settings("ensemble", dict(n_members=n_members, **planning))
         self.n_members = n_members
         self.bound_coef = bound_coef
         self.n_particles = n_particles

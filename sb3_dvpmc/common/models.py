@@ -123,12 +123,12 @@ class DynamicsModel(nn.Module, ABC):
     def predict_normalized(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
         """The deterministic prediction of the standardised state difference."""
 
-    def propagator(self, batch_size: int, generator: th.Generator | None = None) -> DynamicsFn:
+    def propagator(self, batch_size: int, generator: th.Generator | None = None) -> DynamicsFn | None:
         """
         The one-step function that moves ``batch_size`` imagined particles (rows) at every step of a
-        rollout; the deterministic model moves every row by its prediction.
+        rollout, or ``None`` when every row moves by the model's own prediction (the deterministic model).
         """
-        return self
+        return None
 
 
 class PredictiveModel(DynamicsModel):

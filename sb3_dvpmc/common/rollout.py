@@ -152,11 +152,10 @@ class ImaginedRollout:
         n_particles = self.n_particles if particles else 1
         rows = n_envs * n_sequences * n_particles
         state = obs.reshape(n_envs, 1, 1, obs_dim).expand(n_envs, n_sequences, n_particles, obs_dim).reshape(rows, obs_dim)
-        if self.dynamics_fn is not None:
-            step_fn: DynamicsFn = self.dynamics_fn
-        elif particles:
+        step_fn: DynamicsFn | None = self.dynamics_fn
+        if step_fn is None and particles:
             step_fn = self.dynamics.propagator(rows, self.generator if generator is None else generator)
-        else:
+        if step_fn is None:  # the model's own prediction (a compiled copy stays compiled)
             step_fn = self.dynamics
         alive = th.ones(rows, device=obs.device)
         returns = th.zeros(rows, device=obs.device)

@@ -328,11 +328,13 @@ class DVPMCPolicy(BasePolicy):
         if state is None:
             return None
         keys = list(self.planner.initial_memory(1))
-        if not isinstance(state, tuple) or len(state) != len(keys):
+        if not isinstance(state, tuple) or not all(isinstance(value, np.ndarray) for value in state):
             raise ValueError(
-                f"state must be what DVPMC's predict() returned (a tuple of {len(keys)} arrays: {keys}) or None; "
+                f"state must be what DVPMC's predict() returned (a tuple of numpy arrays: {keys}) or None; "
                 f"got {type(state).__name__}"
             )
+        if len(state) != len(keys):
+            return None  # the memory of another planner (before a set_acting): start afresh
         arrays = zip(keys, state, strict=True)
         return {key: th.as_tensor(np.asarray(value), dtype=th.float32, device=self.device) for key, value in arrays}
 
