@@ -9,7 +9,7 @@ from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_dvpmc import DVPMC
 
-from .helpers import ToyEnv, tiny_kwargs
+from .helpers import ToyEnv, tiny_dvpmc_kwargs
 
 BOX_OBS = spaces.Box(-1.0, 1.0, (3,), np.float32)
 BOX_ACT = spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -108,7 +108,7 @@ def test_invalid_planner_setting_is_rejected():
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_predict_rejects_non_finite_observations(bad):
-    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), **tiny_kwargs())
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), **tiny_dvpmc_kwargs())
     obs = np.zeros(3, np.float32)
     assert model.predict(obs)[0].shape == (2,)
     obs[1] = bad
@@ -120,7 +120,7 @@ def test_predict_rejects_non_finite_observations(bad):
 
 @pytest.mark.parametrize("step", [5, 70])  # during the random warm-up and while planning
 def test_learn_rejects_nan_reward(step):
-    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, nan_reward_at=step), **tiny_kwargs())
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, nan_reward_at=step), **tiny_dvpmc_kwargs())
     with pytest.raises(ValueError, match="non-finite reward"):
         model.learn(100)
     assert model.replay_buffer.size() == step - 1  # nothing non-finite entered the buffer
@@ -129,7 +129,7 @@ def test_learn_rejects_nan_reward(step):
 
 @pytest.mark.parametrize("step", [5, 70])
 def test_learn_rejects_nan_observation(step):
-    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, nan_obs_at=step), **tiny_kwargs())
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, nan_obs_at=step), **tiny_dvpmc_kwargs())
     with pytest.raises(ValueError, match="non-finite observation"):
         model.learn(100)
     assert model.replay_buffer.size() == step - 1
@@ -139,13 +139,13 @@ def test_learn_rejects_nan_observation(step):
 def test_learn_rejects_nan_terminal_observation():
     # The NaN arrives with the last step of an episode: the VecEnv resets, so it is only in the
     # terminal observation of the info dict.
-    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, episode_length=10, nan_obs_at=10), **tiny_kwargs())
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT, episode_length=10, nan_obs_at=10), **tiny_dvpmc_kwargs())
     with pytest.raises(ValueError, match="non-finite terminal observation"):
         model.learn(30)
 
 
 def test_save_refuses_nan_weights(tmp_path):
-    model = DVPMC("MlpPolicy", gym.make("Pendulum-v1"), **tiny_kwargs())
+    model = DVPMC("MlpPolicy", gym.make("Pendulum-v1"), **tiny_dvpmc_kwargs())
     model.save(tmp_path / "ok.zip")
     assert (tmp_path / "ok.zip").exists()
     with th.no_grad():
@@ -157,16 +157,22 @@ def test_save_refuses_nan_weights(tmp_path):
 
 
 def test_save_refuses_inf_in_normaliser(tmp_path):
-    model = DVPMC("MlpPolicy", gym.make("Pendulum-v1"), **tiny_kwargs())
+    model = DVPMC("MlpPolicy", gym.make("Pendulum-v1"), **tiny_dvpmc_kwargs())
     model.policy.value_target.net[-1].bias.data.fill_(float("inf"))
     with pytest.raises(ValueError, match="value_target"):
         model.save(tmp_path / "bad.zip")
     assert not (tmp_path / "bad.zip").exists()
 
 
-@pytest.mark.parametrize("planner_kwargs", [{"temperature": 1.0}, {"horizon": 5}])
-def test_unknown_or_duplicated_planner_kwargs_are_named(planner_kwargs):
-    with pytest.raises(ValueError, match="planner_kwargs.*unknown keys"):
+@pytest.mark.parametrize(
+    "planner_kwargs, match",
+    [
+        ({"temperature": 1.0}, r"planner_kwargs.*unknown keys"),
+        ({"horizon": 5}, r"planner_kwargs.*\['horizon'\] are DVPMC parameters"),
+    ],
+)
+def test_unknown_or_duplicated_planner_kwargs_are_named(planner_kwargs, match):
+    with pytest.raises(ValueError, match=match):
         DVPMC("MlpPolicy", "Pendulum-v1", planner_kwargs=planner_kwargs)
 
 
@@ -198,12 +204,10 @@ def test_invalid_ensemble_settings_are_rejected_before_any_env_is_built(kwargs, 
             {"init_std": 0.5},
             r"unknown keys \['init_std'\]; 'mppi' accepts \['noise_std', 'smoothing', 'temperature'\]",
         ),
-        ("mppi", {"n_elites": 3}, r"unknown keys \['n_elites'\]; 'mppi' accepts"),
-        (
-            "icem",
-            {"temperature": 1.0, "population_size": 8},
-            r"unknown keys \['population_size', 'temperature'\]; 'icem' accepts",
-        ),
+        # DVPMC's own settings are set once, as DVPMC(n_elites=...), whatever the planner.
+        ("mppi", {"n_elites": 3}, r"\['n_elites'\] are DVPMC parameters"),
+        ("icem", {"temperature": 1.0, "population_size": 8}, r"\['population_size'\] are DVPMC parameters"),
+        ("icem", {"temperature": 1.0}, r"unknown keys \['temperature'\]; 'icem' accepts"),
     ],
 )
 def test_planner_kwargs_are_checked_against_the_chosen_planner(planner, planner_kwargs, match):
@@ -213,6 +217,6 @@ def test_planner_kwargs_are_checked_against_the_chosen_planner(planner, planner_
 
 def test_mppi_noise_std_per_action_dimension_must_fit_the_action_space():
     model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), planner="mppi", planner_kwargs={"noise_std": [0.1, 0.3]})
-    assert model.policy.planner.settings()["noise_std"] == [0.1, 0.3]
+    assert model.policy.planner.settings.noise_std == (0.1, 0.3)
     with pytest.raises(ValueError, match=r"noise_std=\[0\.1, 0\.2, 0\.3\].*action_dim=2"):
         DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), planner="mppi", planner_kwargs={"noise_std": [0.1, 0.2, 0.3]})

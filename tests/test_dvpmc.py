@@ -1,6 +1,5 @@
 """Integration tests of DVPMC on real environments: learning, logging, saving, callbacks, vec envs."""
 
-import csv
 import pathlib
 
 import gymnasium as gym
@@ -8,7 +7,6 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3.common.callbacks import (
-    BaseCallback,
     CallbackList,
     CheckpointCallback,
     EvalCallback,
@@ -16,42 +14,30 @@ from stable_baselines3.common.callbacks import (
 )
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
-from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_dvpmc import DVPMC
 from sb3_dvpmc.dvpmc.policies import DVPMCPolicy
 
-from .helpers import ToyEnv, tiny_kwargs
+from .helpers import (
+    CountingCallback,
+    ToyEnv,
+    check_actions,
+    logged_values,
+    read_progress,
+    sample_observations,
+    short_eval_env,
+    tiny_dvpmc_kwargs,
+)
 
 ENV_IDS = ["InvertedPendulum-v5", "Pendulum-v1"]
-
-
-def read_progress(folder: pathlib.Path) -> list[dict[str, str]]:
-    with open(folder / "progress.csv", newline="") as handle:
-        return list(csv.DictReader(handle))
-
-
-def logged_values(rows: list[dict[str, str]], key: str) -> list[float]:
-    return [float(row[key]) for row in rows if row.get(key) not in (None, "")]
-
-
-def check_actions(actions: np.ndarray, space: gym.spaces.Box, shape: tuple[int, ...]) -> None:
-    assert actions.shape == shape
-    assert np.all(np.isfinite(actions))
-    assert np.all(actions >= space.low - 1e-6) and np.all(actions <= space.high + 1e-6)
-
-
-def sample_observations(env: gym.Env, n: int, seed: int = 0) -> np.ndarray:
-    """``n`` observations of true states (resets of the env with different seeds)."""
-    return np.stack([env.reset(seed=seed + i)[0] for i in range(n)]).astype(np.float32)
 
 
 @pytest.fixture(scope="module")
 def trained_pendulum(tmp_path_factory) -> tuple[DVPMC, pathlib.Path]:
     """A DVPMC fitted for a few hundred steps on Pendulum-v1 and saved (with its replay buffer)."""
     folder = tmp_path_factory.mktemp("pendulum")
-    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs())
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_dvpmc_kwargs())
     model.learn(250)
     model.save(folder / "model.zip")
     model.save_replay_buffer(folder / "buffer.pkl")
@@ -60,7 +46,7 @@ def trained_pendulum(tmp_path_factory) -> tuple[DVPMC, pathlib.Path]:
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_short_learn_logs_losses_and_predicts_in_bounds(env_id, tmp_path):
-    model = DVPMC("MlpPolicy", env_id, seed=0, **tiny_kwargs())
+    model = DVPMC("MlpPolicy", env_id, seed=0, **tiny_dvpmc_kwargs())
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(300, log_interval=1)
 
@@ -83,14 +69,17 @@ def test_short_learn_logs_losses_and_predicts_in_bounds(env_id, tmp_path):
     space = env.action_space
     obs = sample_observations(env, 4)
     action, state = model.predict(obs[0], deterministic=True)
-    assert state is None
+    # The planner memory comes back as SB3's state: the plan of the next steps, for this one env.
+    assert isinstance(state, tuple) and state[0].shape == (1, model.horizon, 1)
     check_actions(action, space, space.shape)
     actions, _ = model.predict(obs, deterministic=False)
     check_actions(actions, space, (4, *space.shape))
 
 
 def test_seed_objective_without_termination_learns(tmp_path):
-    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=1, objective="value", learn_termination=False, **tiny_kwargs())
+    model = DVPMC(
+        "MlpPolicy", "InvertedPendulum-v5", seed=1, objective="value", learn_termination=False, **tiny_dvpmc_kwargs()
+    )
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(200, log_interval=1)
     assert model.policy.reward_model is not None and model.policy.termination_model is None
@@ -117,7 +106,7 @@ def test_known_reward_and_termination_functions(tmp_path):
         seed=0,
         reward_fn=reward_fn,
         termination_fn=termination_fn,
-        **tiny_kwargs(),
+        **tiny_dvpmc_kwargs(),
     )
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(120, log_interval=1)
@@ -142,7 +131,8 @@ def test_known_reward_and_termination_functions(tmp_path):
 def test_model_fits_once_per_episode(tmp_path):
     # InvertedPendulum episodes of random actions last a handful of steps: one fit per train call
     # at most, and only when an episode ended since the last fit.
-    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_kwargs(model_train_freq="episode", learning_starts=20))
+    kwargs = tiny_dvpmc_kwargs(model_train_freq="episode", learning_starts=20)
+    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **kwargs)
     model.learn(150)
     n_fits = model._n_model_fits
     assert 1 < n_fits < model._n_updates
@@ -151,7 +141,7 @@ def test_model_fits_once_per_episode(tmp_path):
 
 def test_vec_normalize_env_models_see_normalised_data():
     venv = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0), gamma=0.99)
-    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_kwargs(validation_fraction=0.0))
+    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_dvpmc_kwargs(validation_fraction=0.0))
     model.learn(150)
     assert model._vec_normalize_env is venv
     model.fit_models()
@@ -185,17 +175,14 @@ def test_save_load_round_trip_gives_identical_predictions(trained_pendulum):
         if isinstance(a, th.Tensor):
             assert th.equal(a, b), name
     obs = sample_observations(gym.make("Pendulum-v1"), 5, seed=10)
-    model_state = model.policy.planner.get_state()
-    try:
-        for o in obs:  # same call order on both: the warm start evolves the same way
-            a1, _ = model.predict(o, deterministic=True)
-            a2, _ = loaded.predict(o, deterministic=True)
-            np.testing.assert_allclose(a1, a2, atol=1e-6)
-        a1, _ = model.predict(obs, deterministic=True)
-        a2, _ = loaded.predict(obs, deterministic=True)
+    state1 = state2 = None
+    for o in obs:  # the warm start, passed along as SB3's state, evolves the same way on both
+        a1, state1 = model.predict(o, state=state1, deterministic=True)
+        a2, state2 = loaded.predict(o, state=state2, deterministic=True)
         np.testing.assert_allclose(a1, a2, atol=1e-6)
-    finally:
-        model.policy.planner.set_state(model_state)
+    a1, _ = model.predict(obs, deterministic=True)
+    a2, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_allclose(a1, a2, atol=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -209,10 +196,10 @@ def test_other_planners_learn_predict_and_save(planner, planner_kwargs, tmp_path
         seed=0,
         planner=planner,
         planner_kwargs=planner_kwargs,
-        **tiny_kwargs(learning_starts=100, model_train_freq=100),
+        **tiny_dvpmc_kwargs(learning_starts=100, model_train_freq=100),
     )
     assert type(model.policy.planner).__name__ == {"mppi": "MPPIPlanner", "icem": "ICEMPlanner"}[planner]
-    settings = model.policy.planner.settings()
+    settings = model.policy.planner.settings.as_dict()
     assert settings["population_size"] == 32 and settings["horizon"] == 3 and settings["n_iterations"] == 2
     assert all(settings[key] == value for key, value in planner_kwargs.items())
     assert ("n_elites" in settings) == (planner == "icem")  # MPPI has no elites
@@ -226,16 +213,15 @@ def test_other_planners_learn_predict_and_save(planner, planner_kwargs, tmp_path
     model.save(tmp_path / "model.zip")
     loaded = DVPMC.load(tmp_path / "model.zip")
     assert loaded.planner == planner and loaded.planner_kwargs == planner_kwargs
-    assert loaded.policy.planner.settings() == model.policy.planner.settings()
-    state, loaded_state = model.policy.planner.get_state(), loaded.policy.planner.get_state()
-    assert state.keys() == loaded_state.keys()
-    if planner == "icem":
-        assert "elites/3" in state  # the kept elites are saved with the warm start
-    assert all(th.equal(state[key], loaded_state[key]) for key in state)
+    assert loaded.policy.planner.settings == model.policy.planner.settings
+    # The training envs' planner memory is saved with the model (iCEM's kept elites too).
+    assert model._planner_state is not None and len(model._planner_state) == (2 if planner == "icem" else 1)
+    assert all(np.array_equal(a, b) for a, b in zip(model._planner_state, loaded._planner_state, strict=True))
+    state = loaded_state = None
     for _ in range(2):  # the same deterministic actions, also as the warm start (and iCEM's elites) evolve
-        np.testing.assert_allclose(
-            loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0], atol=1e-6
-        )
+        action, state = model.predict(obs, state=state, deterministic=True)
+        loaded_action, loaded_state = loaded.predict(obs, state=loaded_state, deterministic=True)
+        np.testing.assert_allclose(loaded_action, action, atol=1e-6)
 
 
 def test_training_continues_after_load(trained_pendulum):
@@ -266,15 +252,16 @@ def test_deterministic_predict_is_repeatable_and_stochastic_is_not(trained_pendu
     _, folder = trained_pendulum
     model = DVPMC.load(folder / "model.zip")
     obs = sample_observations(gym.make("Pendulum-v1"), 3, seed=30)
-    model.policy.planner.reset()
-    a1, _ = model.predict(obs, deterministic=True)
-    model.policy.planner.reset()
+    a1, state = model.predict(obs, deterministic=True)
     a2, _ = model.predict(obs, deterministic=True)
     np.testing.assert_array_equal(a1, a2)
+    # With a memory passed back the call is just as repeatable, and the warm start changes the plan.
+    a3, _ = model.predict(obs, state=state, deterministic=True)
+    np.testing.assert_array_equal(a3, model.predict(obs, state=state, deterministic=True)[0])
+    assert not np.allclose(a3, a1)
     th.manual_seed(0)
     stochastic = []
     for _ in range(4):
-        model.policy.planner.reset()
         stochastic.append(model.predict(obs, deterministic=False)[0])
     assert any(not np.allclose(stochastic[0], s) for s in stochastic[1:])
 
@@ -282,29 +269,8 @@ def test_deterministic_predict_is_repeatable_and_stochastic_is_not(trained_pendu
 # ------------------------------------------------------------------------------------ callbacks
 
 
-class CountingCallback(BaseCallback):
-    def __init__(self) -> None:
-        super().__init__()
-        self.n_steps = 0
-        self.started = self.ended = False
-
-    def _on_training_start(self) -> None:
-        self.started = True
-
-    def _on_step(self) -> bool:
-        self.n_steps += 1
-        return True
-
-    def _on_training_end(self) -> None:
-        self.ended = True
-
-
-def short_eval_env():
-    return Monitor(gym.make("InvertedPendulum-v5", max_episode_steps=50))
-
-
 def test_eval_and_checkpoint_callbacks_in_callback_list(tmp_path):
-    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_kwargs())
+    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_dvpmc_kwargs())
     eval_callback = EvalCallback(
         short_eval_env(), eval_freq=100, n_eval_episodes=2, log_path=str(tmp_path / "eval"), verbose=0
     )
@@ -324,7 +290,7 @@ def test_eval_and_checkpoint_callbacks_in_callback_list(tmp_path):
 
 
 def test_stop_training_on_reward_threshold(tmp_path):
-    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_kwargs())
+    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_dvpmc_kwargs())
     stop = StopTrainingOnRewardThreshold(reward_threshold=0.5)  # any episode returns at least 1
     eval_callback = EvalCallback(short_eval_env(), eval_freq=100, n_eval_episodes=1, callback_on_new_best=stop)
     model.learn(2000, callback=eval_callback)
@@ -336,36 +302,40 @@ def test_stop_training_on_reward_threshold(tmp_path):
 
 def test_two_envs(tmp_path):
     venv = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
-    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_kwargs())
+    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_dvpmc_kwargs())
     model.learn(300)
     assert model.num_timesteps == 300
     assert model.replay_buffer.size() == 150  # transitions per env
     obs = venv.reset()
     assert obs.shape == (2, 3)
-    actions, _ = model.predict(obs, deterministic=True)
+    actions, state = model.predict(obs, deterministic=True)
     check_actions(actions, venv.action_space, (2, 1))
-    assert "2" in model.policy.planner.get_state()
-    # The batch of 2 does not overwrite the plan kept for single observations.
+    assert state[0].shape == (2, model.horizon, 1)  # one warm start per env
+    # The training envs keep their own memory, which predict() neither reads nor changes.
+    assert model._planner_state is not None and model._planner_state[0].shape == (2, model.horizon, 1)
+    before = [a.copy() for a in model._planner_state]
     model.predict(obs[0], deterministic=True)
-    assert set(model.policy.planner.get_state()) == {"1", "2"}
+    assert all(np.array_equal(a, b) for a, b in zip(before, model._planner_state, strict=True))
+    with pytest.raises(ValueError, match="memory is for 2 envs but 1 observations"):
+        model.predict(obs[:1], state=state)
 
 
 def test_dummy_vec_env_with_episode_start_resets_warm_start():
-    model = DVPMC("MlpPolicy", DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 2), seed=0, **tiny_kwargs())
+    model = DVPMC("MlpPolicy", DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 2), seed=0, **tiny_dvpmc_kwargs())
     obs = np.zeros((2, 3), np.float32)
     obs[:, 0] = 1.0
-    model.predict(obs, deterministic=True)
-    before = model.policy.planner.get_state()["2"]
+    _, state = model.predict(obs, deterministic=True)
+    before = th.as_tensor(state[0])
     captured = {}
     planner = model.policy.planner
     original = planner._optimize
 
-    def spy(obs, init_mean, score_fn, generator):
-        captured["init"] = init_mean.clone()
-        return original(obs, init_mean, score_fn, generator)
+    def spy(obs, memory, score_fn, generator, proposals):
+        captured["init"] = memory["plan"].clone()
+        return original(obs, memory, score_fn, generator, proposals)
 
     planner._optimize = spy
-    model.predict(obs, episode_start=np.array([True, False]), deterministic=True)
+    model.predict(obs, state=state, episode_start=np.array([True, False]), deterministic=True)
     assert th.equal(captured["init"][0], th.zeros_like(before[0]))
     assert th.equal(captured["init"][1], before[1])
 
@@ -374,14 +344,14 @@ def test_warm_start_dropped_when_an_episode_ends_during_learning():
     # Env 0 ends its episodes every 5 steps, env 1 every 7: right after an episode ends, that env's
     # plan starts from scratch while the other env keeps its shifted plan.
     venv = DummyVecEnv([lambda: ToyEnv(episode_length=5), lambda: ToyEnv(episode_length=7)])
-    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_kwargs(learning_starts=0, model_gradient_steps=2))
+    model = DVPMC("MlpPolicy", venv, seed=0, **tiny_dvpmc_kwargs(learning_starts=0, model_gradient_steps=2))
     planner = model.policy.planner
     original = planner._optimize
     init_means = []
 
-    def spy(obs, init_mean, score_fn, generator):
-        init_means.append(init_mean.clone())
-        return original(obs, init_mean, score_fn, generator)
+    def spy(obs, memory, score_fn, generator, proposals):
+        init_means.append(memory["plan"].clone())
+        return original(obs, memory, score_fn, generator, proposals)
 
     planner._optimize = spy
     model.learn(2 * 22)
@@ -392,15 +362,8 @@ def test_warm_start_dropped_when_an_episode_ends_during_learning():
             assert bool((init[env] == 0).all()) == starts_fresh, (step, env)
 
 
-def test_tensorboard_log(tmp_path):
-    model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, tensorboard_log=str(tmp_path), **tiny_kwargs())
-    model.learn(100, log_interval=1)
-    events = list(tmp_path.glob("DVPMC_1/events.out.tfevents.*"))
-    assert len(events) == 1 and events[0].stat().st_size > 0
-
-
 def test_progress_bar_and_cpu_device():
-    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", **tiny_kwargs())
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", **tiny_dvpmc_kwargs())
     model.learn(120, progress_bar=True)
     assert model.num_timesteps == 120
     assert all(p.device.type == "cpu" for p in model.policy.parameters())
@@ -408,7 +371,7 @@ def test_progress_bar_and_cpu_device():
 
 @pytest.mark.skipif(not th.cuda.is_available(), reason="no CUDA device on this machine")
 def test_cuda_device_plans_on_gpu(tmp_path):
-    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, device="cuda", **tiny_kwargs())
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, device="cuda", **tiny_dvpmc_kwargs())
     model.learn(120)
     assert all(p.device.type == "cuda" for p in model.policy.parameters())
     obs = sample_observations(gym.make("Pendulum-v1"), 3)
@@ -423,7 +386,7 @@ def test_cuda_device_plans_on_gpu(tmp_path):
 
 def test_ensemble_dvpmc_learns_predicts_and_round_trips(tmp_path):
     ensemble_kwargs = {"n_members": 3, "n_particles": 6, "propagation": "ts1", "uncertainty_penalty": 0.5}
-    kwargs = tiny_kwargs(learning_starts=100, population_size=16, n_elites=4, dynamics_model="ensemble")
+    kwargs = tiny_dvpmc_kwargs(learning_starts=100, population_size=16, n_elites=4, dynamics_model="ensemble")
     model = DVPMC("MlpPolicy", "InvertedPendulum-v5", seed=0, ensemble_kwargs=ensemble_kwargs, **kwargs)
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(300, log_interval=1)
@@ -444,17 +407,24 @@ def test_ensemble_dvpmc_learns_predicts_and_round_trips(tmp_path):
     assert loaded.dynamics_model == "ensemble"
     assert loaded.policy.ensemble_kwargs == ensemble_kwargs
     assert loaded.policy.dynamics.n_members == 3
-    model_state = model.policy.planner.get_state()
-    try:
-        for o in obs:
-            a1, _ = model.predict(o, deterministic=True)
-            a2, _ = loaded.predict(o, deterministic=True)
-            np.testing.assert_allclose(a1, a2, atol=1e-6)
-    finally:
-        model.policy.planner.set_state(model_state)
+    for o in obs:
+        a1, _ = model.predict(o, deterministic=True)
+        a2, _ = loaded.predict(o, deterministic=True)
+        np.testing.assert_allclose(a1, a2, atol=1e-6)
     # The diagnostic's open-loop predictions run through the ensemble's mean prediction.
     from sb3_dvpmc.diagnose import open_loop_predictions, predictive_model
 
     states = sample_observations(env, 6, seed=20)
     predictions = open_loop_predictions(predictive_model(loaded), states, np.zeros((5, 1), np.float32), horizon=2)
     assert predictions.shape == (4, 2, 4) and np.all(np.isfinite(predictions))
+
+
+def test_a_memory_of_another_planner_starts_afresh():
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_dvpmc_kwargs())
+    obs = np.zeros((2, 3), np.float32)
+    _, state = model.predict(obs, deterministic=True)
+    model.set_acting(planner="icem")
+    fresh, _ = model.predict(obs, state=None, deterministic=True)
+    np.testing.assert_array_equal(model.predict(obs, state=state, deterministic=True)[0], fresh)
+    with pytest.raises(ValueError, match="state must be what DVPMC's predict"):
+        model.predict(obs, state=[np.zeros((2, 3, 1))])

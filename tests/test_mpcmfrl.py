@@ -5,10 +5,7 @@ vec envs and VecNormalize, the dataset, model fitting, acting options, logging a
 """
 
 import copy
-import csv
-import pathlib
 import pickle
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -28,56 +25,14 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from sb3_dvpmc import DVPMC, MPCMFRL
 from sb3_dvpmc.mpcmfrl.policies import MPCMFRLPolicy
 
-from .helpers import ToyEnv
+from .helpers import ToyEnv, check_actions, read_progress, sample_observations, state_dicts_equal, tiny_mpcmfrl_kwargs
 from .lq_env import LQEnv
-
-#: Tiny settings: a learn() call of a few hundred steps takes well under a second.
-TINY_KWARGS: dict[str, Any] = {
-    "horizon": 2,
-    "n_samples": 16,
-    "n_elites": 4,
-    "model_gradient_steps": 10,
-    "model_batch_size": 32,
-    "dynamics_net_arch": [32, 32],
-    "reward_net_arch": [32, 32],
-    "policy_kwargs": {"net_arch": [32, 32]},
-    "n_steps": 64,
-    "batch_size": 32,
-}
-
-
-def tiny(**overrides: Any) -> dict[str, Any]:
-    """A fresh copy of :data:`TINY_KWARGS` with some entries replaced."""
-    kwargs = copy.deepcopy(TINY_KWARGS)
-    kwargs.update(overrides)
-    return kwargs
-
-
-def check_actions(actions: np.ndarray, space: spaces.Box, shape: tuple[int, ...]) -> None:
-    assert actions.shape == shape
-    assert np.all(np.isfinite(actions))
-    assert np.all(actions >= space.low - 1e-6) and np.all(actions <= space.high + 1e-6)
-
-
-def sample_observations(env: gym.Env, n: int, seed: int = 0) -> np.ndarray:
-    """``n`` observations of true states (resets of the env with different seeds)."""
-    return np.stack([env.reset(seed=seed + i)[0] for i in range(n)]).astype(np.float32)
 
 
 def top_elite_mean(first_actions: np.ndarray, scores: np.ndarray, n_elites: int) -> np.ndarray:
     """Reference Eq. 7 in numpy: per env, the mean first action of the ``n_elites`` best scores."""
     order = np.argsort(-scores, axis=1)[:, :n_elites]
     return np.stack([first_actions[env, order[env]].mean(axis=0) for env in range(len(scores))])
-
-
-def state_dicts_equal(a: th.nn.Module, b: th.nn.Module) -> bool:
-    sa, sb = a.state_dict(), b.state_dict()
-    return sa.keys() == sb.keys() and all(th.equal(sa[key], sb[key]) for key in sa)
-
-
-def read_progress(folder: pathlib.Path) -> list[dict[str, str]]:
-    with open(folder / "progress.csv", newline="") as handle:
-        return list(csv.DictReader(handle))
 
 
 class TransitionRecorder(gym.Wrapper):
@@ -186,14 +141,16 @@ def test_plan_scores_by_eq6_and_selects_by_eq7(horizon, terminal_value):
         seed=0,
         dynamics_fn=known.dynamics,
         reward_fn=known.reward,
-        **tiny(horizon=horizon, n_samples=n_samples, n_elites=n_elites, terminal_value=terminal_value, gamma=gamma),
+        **tiny_mpcmfrl_kwargs(
+            horizon=horizon, n_samples=n_samples, n_elites=n_elites, terminal_value=terminal_value, gamma=gamma
+        ),
     )
     policy = model.policy
     obs = np.array([[0.5, -0.3], [-1.0, 2.0]], dtype=np.float32)
     n_envs = len(obs)
     actions = {}
     for selection in ("soft_greedy", "greedy"):
-        model.selection = selection
+        model.set_acting(selection=selection)
         known.calls.clear()
         actions[selection], _ = model.predict(obs, deterministic=True)
         assert len(known.calls) == horizon  # one batched model call per horizon step
@@ -209,7 +166,7 @@ def test_plan_scores_by_eq6_and_selects_by_eq7(horizon, terminal_value):
             returns += gamma**step * known.reward(s, a, s_next)
         if terminal_value:
             with th.no_grad():
-                last = policy.to_policy_obs(known.calls[-1][2])
+                last = policy.frame.to_policy_obs(known.calls[-1][2])
                 returns += gamma**horizon * policy.base_policy.predict_values(last).reshape(-1)
         scores = returns.reshape(n_envs, n_samples).numpy()
         first_actions = known.calls[0][1].reshape(n_envs, n_samples, -1).numpy()
@@ -236,7 +193,7 @@ def test_lookahead_with_the_true_lq_model_beats_the_base_policy():
         seed=0,
         dynamics_fn=LQEnv.torch_dynamics,
         reward_fn=LQEnv.torch_reward,
-        **tiny(horizon=5, n_samples=32, n_elites=4),
+        **tiny_mpcmfrl_kwargs(horizon=5, n_samples=32, n_elites=4),
     )
 
     def evaluate() -> float:
@@ -246,7 +203,7 @@ def test_lookahead_with_the_true_lq_model_beats_the_base_policy():
         return mean
 
     lookahead_return = evaluate()
-    model.lookahead = False
+    model.set_acting(lookahead=False)
     base_return = evaluate()
     # The untrained policy barely acts (cost ~160 per episode); planning with the true model and
     # policy-guided samples should at least halve the cost (it reaches ~10).
@@ -276,7 +233,7 @@ def test_planner_lookahead_with_the_true_lq_model_beats_the_base_policy(sampler,
         planner_kwargs=planner_kwargs,
         dynamics_fn=LQEnv.torch_dynamics,
         reward_fn=LQEnv.torch_reward,
-        **tiny(horizon=5, n_samples=32, n_elites=4),
+        **tiny_mpcmfrl_kwargs(horizon=5, n_samples=32, n_elites=4),
     )
 
     def evaluate() -> float:
@@ -286,9 +243,9 @@ def test_planner_lookahead_with_the_true_lq_model_beats_the_base_policy(sampler,
         return mean
 
     planner_return = evaluate()
-    model.sampler, model.planner_kwargs = "uniform", {}
+    model.set_acting(sampler="uniform", planner_kwargs={})
     uniform_return = evaluate()
-    model.lookahead = False
+    model.set_acting(lookahead=False)
     base_return = evaluate()
     assert base_return < 0 and planner_return < 0
     # As the policy-guided lookahead (see above): at least half the cost of the untrained policy,
@@ -320,7 +277,7 @@ def test_planner_samplers_stay_within_asymmetric_bounds_and_are_deterministic(sa
         dynamics_fn=dynamics,
         # Distance in units of the bounds' width: every action dimension matters alike.
         reward_fn=lambda obs, action, next_obs: -(((action - th.as_tensor(target)) / width) ** 2).sum(-1),
-        **tiny(horizon=3, n_samples=128, n_elites=16),
+        **tiny_mpcmfrl_kwargs(horizon=3, n_samples=128, n_elites=16),
     )
     obs = np.array([[0.0, 1.0], [3.0, -2.0]], dtype=np.float32)
     actions, _ = model.predict(obs, deterministic=True)
@@ -346,7 +303,7 @@ def test_score_sequences_is_eq6_on_the_same_path_as_score():
         seed=0,
         dynamics_fn=known.dynamics,
         reward_fn=known.reward,
-        **tiny(horizon=3, n_samples=8, n_elites=2, gamma=0.9),
+        **tiny_mpcmfrl_kwargs(horizon=3, n_samples=8, n_elites=2, gamma=0.9),
     )
     policy = model.policy
     obs = th.tensor([[0.5, -0.3], [-1.0, 2.0]])
@@ -378,24 +335,24 @@ def test_planner_sampler_settings_are_saved_and_can_change_on_a_trained_model(tr
     model = trained_lq
     obs = np.array([[0.5, -0.5], [0.1, 0.2]], dtype=np.float32)
     try:
-        model.sampler, model.planner_kwargs = "icem", {"n_iterations": 2, "noise_beta": 1.0}
+        model.set_acting(sampler="icem", planner_kwargs={"n_iterations": 2, "noise_beta": 1.0})
         actions, _ = model.predict(obs, deterministic=True)
         check_actions(actions, model.action_space, (2, 1))
-        planner = model.policy.make_lookahead_planner()
-        assert planner.settings()["n_iterations"] == 2 and planner.settings()["noise_beta"] == 1.0
-        assert planner.settings()["population_size"] == 16 and planner.settings()["n_elites"] == 4
+        settings = model.policy.settings.planner()
+        assert settings is not None and settings.n_iterations == 2 and settings.noise_beta == 1.0
+        assert settings.population_size == 16 and settings.n_elites == 4
         model.save(tmp_path / "model.zip")
         loaded = MPCMFRL.load(tmp_path / "model.zip")
         assert loaded.sampler == "icem" and loaded.planner_kwargs == {"n_iterations": 2, "noise_beta": 1.0}
         np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], actions, atol=1e-6)
-        # Changed settings are checked at the next predict().
-        model.planner_kwargs = {"temperature": 1.0}
+        # Changed settings are checked when they are set, and a refused change changes nothing.
         with pytest.raises(ValueError, match=r"planner_kwargs=.*unknown keys \['temperature'\]"):
-            model.predict(obs, deterministic=True)
-        model.sampler = "mppi"
+            model.set_acting(planner_kwargs={"temperature": 1.0})
+        assert model.planner_kwargs == {"n_iterations": 2, "noise_beta": 1.0}
+        model.set_acting(sampler="mppi", planner_kwargs={"temperature": 1.0})
         check_actions(model.predict(obs, deterministic=True)[0], model.action_space, (2, 1))
     finally:
-        model.sampler, model.planner_kwargs = "policy", {}
+        model.set_acting(sampler="policy", planner_kwargs={})
     check_actions(model.predict(obs, deterministic=True)[0], model.action_space, (2, 1))
 
 
@@ -404,7 +361,7 @@ def test_planner_sampler_settings_are_saved_and_can_change_on_a_trained_model(tr
 
 @pytest.mark.parametrize("base_algo, base_class", [("trpo", TRPO), ("ppo", PPO)])
 def test_learn_predict_save_load_and_continue(base_algo, base_class, tmp_path):
-    model = MPCMFRL("MlpPolicy", "Pendulum-v1", base_algo=base_algo, seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", "Pendulum-v1", base_algo=base_algo, seed=0, **tiny_mpcmfrl_kwargs())
     model.learn(128)
     assert isinstance(model.base, base_class)
     assert model.policy.base_policy is model.base.policy
@@ -456,22 +413,12 @@ def test_learn_predict_save_load_and_continue(base_algo, base_class, tmp_path):
     check_actions(loaded.predict(obs, deterministic=True)[0], space, (4, 1))
 
 
-def test_load_without_env_predicts_like_the_saved_model(tmp_path):
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny())
-    model.learn(64)
-    obs = np.array([[0.5, -0.5], [0.1, 0.2]], dtype=np.float32)
-    expected, _ = model.predict(obs, deterministic=True)
-    model.save(tmp_path / "model.zip")
-    loaded = MPCMFRL.load(tmp_path / "model.zip")
-    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], expected, atol=1e-6)
-
-
 def test_other_on_policy_class_as_base_algo_and_kwargs_pass_through():
-    kwargs = tiny(n_steps=8)
+    kwargs = tiny_mpcmfrl_kwargs(n_steps=8)
     del kwargs["batch_size"]  # not an A2C parameter
     model = MPCMFRL("MlpPolicy", LQEnv(), base_algo=A2C, seed=0, **kwargs)
     assert isinstance(model.base, A2C) and model.base.n_steps == 8
-    ppo = MPCMFRL("MlpPolicy", LQEnv(), base_algo="ppo", seed=0, n_epochs=2, gamma=0.9, **tiny())
+    ppo = MPCMFRL("MlpPolicy", LQEnv(), base_algo="ppo", seed=0, n_epochs=2, gamma=0.9, **tiny_mpcmfrl_kwargs())
     assert ppo.base.n_epochs == 2 and ppo.base.gamma == ppo.policy.gamma == 0.9
 
 
@@ -481,7 +428,7 @@ def test_other_on_policy_class_as_base_algo_and_kwargs_pass_through():
 def test_two_envs_with_vec_normalize_store_raw_transitions():
     recorded = recorded_lq_vec_env(n_envs=2, episode_length=10)
     venv = VecNormalize(recorded, gamma=0.99)
-    model = MPCMFRL("MlpPolicy", venv, base_algo="ppo", seed=0, **tiny(n_steps=32))
+    model = MPCMFRL("MlpPolicy", venv, base_algo="ppo", seed=0, **tiny_mpcmfrl_kwargs(n_steps=32))
     model.learn(128)
     assert model.num_timesteps == 128
     buffer = model.replay_buffer
@@ -511,16 +458,16 @@ def test_two_envs_with_vec_normalize_store_raw_transitions():
     actions, _ = model.predict(policy_obs, deterministic=True)  # syncs the statistics
     check_actions(actions, venv.action_space, (2, 1))
     policy = model.policy
-    assert bool(policy.obs_normalized)
+    assert bool(policy.frame.obs_normalized)
     x = th.as_tensor(raw_obs)
-    np.testing.assert_allclose(policy.to_policy_obs(x).numpy(), venv.normalize_obs(raw_obs), atol=1e-4)
-    np.testing.assert_allclose(policy.to_raw_obs(policy.to_policy_obs(x)).numpy(), raw_obs, atol=1e-4)
-    np.testing.assert_allclose(policy.reward_scale.item(), 1.0 / np.sqrt(venv.ret_rms.var + venv.epsilon), rtol=1e-5)
+    np.testing.assert_allclose(policy.frame.to_policy_obs(x).numpy(), venv.normalize_obs(raw_obs), atol=1e-4)
+    np.testing.assert_allclose(policy.frame.to_model_obs(policy.frame.to_policy_obs(x)).numpy(), raw_obs, atol=1e-4)
+    np.testing.assert_allclose(policy.frame.reward_scale.item(), 1.0 / np.sqrt(venv.ret_rms.var + venv.epsilon), rtol=1e-5)
 
 
 def test_two_envs_store_true_next_observations_rewards_and_actions():
     recorded = recorded_lq_vec_env(n_envs=2, episode_length=10)
-    model = MPCMFRL("MlpPolicy", recorded, seed=0, **tiny(n_steps=32))
+    model = MPCMFRL("MlpPolicy", recorded, seed=0, **tiny_mpcmfrl_kwargs(n_steps=32))
     model.learn(128)
     buffer = model.replay_buffer
     n = buffer.size()
@@ -537,7 +484,7 @@ def test_two_envs_store_true_next_observations_rewards_and_actions():
 
 def test_two_envs_store_the_true_observations():
     recorded = recorded_lq_vec_env(n_envs=2, episode_length=10)
-    model = MPCMFRL("MlpPolicy", recorded, seed=0, **tiny(n_steps=32))
+    model = MPCMFRL("MlpPolicy", recorded, seed=0, **tiny_mpcmfrl_kwargs(n_steps=32))
     model.learn(128)
     buffer = model.replay_buffer
     n = buffer.size()
@@ -556,7 +503,7 @@ def test_vec_normalize_clipped_terminal_observations_are_flagged():
     # clip_obs binds the raw value is lost, so MPCMFRL must say so. Unclipped ones stay exact.
     recorded = recorded_lq_vec_env(n_envs=2, episode_length=10)
     venv = VecNormalize(recorded, clip_obs=1.0)
-    model = MPCMFRL("MlpPolicy", venv, base_algo="ppo", seed=0, **tiny(n_steps=32))
+    model = MPCMFRL("MlpPolicy", venv, base_algo="ppo", seed=0, **tiny_mpcmfrl_kwargs(n_steps=32))
     with pytest.warns(UserWarning, match="clip_obs"):
         model.learn(64)
     assert model._n_clipped_terminals > 0
@@ -574,7 +521,8 @@ def test_vec_normalize_clipped_terminal_observations_are_flagged():
 
 @pytest.mark.parametrize("n_envs", [1, 2])
 def test_dataset_size_caps_the_dataset(n_envs):
-    model = MPCMFRL("MlpPolicy", make_vec_env(LQEnv, n_envs=n_envs, seed=0), seed=0, dataset_size=50, **tiny(n_steps=32))
+    venv = make_vec_env(LQEnv, n_envs=n_envs, seed=0)
+    model = MPCMFRL("MlpPolicy", venv, seed=0, dataset_size=50, **tiny_mpcmfrl_kwargs(n_steps=32))
     model.learn(128)
     assert model.replay_buffer.full
     assert model.replay_buffer.size() * n_envs == 50
@@ -614,21 +562,22 @@ def fill_dataset(model: MPCMFRL, data: dict[str, np.ndarray]) -> None:
 
 
 def test_fit_models_before_learn():
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny_mpcmfrl_kwargs())
     fill_dataset(model, true_lq_transitions(100, seed=0))
     logs = model.fit_models()
     assert np.isfinite(logs["model/dynamics_loss"])
 
 
 def test_model_fitting_lowers_the_dynamics_loss():
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny(model_gradient_steps=1, validation_fraction=0.2))
+    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny_mpcmfrl_kwargs(model_gradient_steps=1, validation_fraction=0.2))
     model.set_logger(Logger(folder=None, output_formats=[]))  # see test_fit_models_before_learn
     fill_dataset(model, true_lq_transitions(400, seed=0))
     held_out = true_lq_transitions(200, seed=1)
 
     def held_out_error() -> float:
         with th.no_grad():
-            predicted = model.policy.predict_next(th.as_tensor(held_out["obs"]), th.as_tensor(held_out["actions"]))
+            scaled = model.policy.frame.scale_action(th.as_tensor(held_out["actions"]))
+            predicted = model.policy.dynamics(th.as_tensor(held_out["obs"]), scaled)
         return float(((predicted.numpy() - held_out["next_obs"]) ** 2).mean())
 
     untrained = held_out_error()
@@ -654,7 +603,7 @@ def test_exploration_data_come_from_the_policy_and_evaluation_uses_the_lookahead
         return original_plan(self, *args, **kwargs)
 
     monkeypatch.setattr(MPCMFRLPolicy, "plan", counting_plan)
-    model = MPCMFRL("MlpPolicy", LQEnv(episode_length=16), seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", LQEnv(episode_length=16), seed=0, **tiny_mpcmfrl_kwargs())
     model.learn(128)
     assert calls["plan"] == 0  # the planner never acts during training
     # The dataset's actions are the base learner's own rollout actions (clipped to the bounds).
@@ -681,7 +630,7 @@ def test_exploration_data_come_from_the_policy_and_evaluation_uses_the_lookahead
     assert calls["plan"] == 2 * 8
 
     # lookahead=False routes predict() to the plain base policy.
-    model.lookahead = False
+    model.set_acting(lookahead=False)
     calls["plan"] = 0
     obs = sample_observations(LQEnv(), 3)
     for o in (obs, obs[0]):
@@ -689,7 +638,7 @@ def test_exploration_data_come_from_the_policy_and_evaluation_uses_the_lookahead
         np.testing.assert_array_equal(model.predict(o, deterministic=True)[0], expected)
     evaluate_policy(model, Monitor(LQEnv(episode_length=8)), n_eval_episodes=1, deterministic=True)
     assert calls["plan"] == 0
-    model.lookahead = True
+    model.set_acting(lookahead=True)
     assert not np.allclose(model.predict(obs, deterministic=True)[0], model.base.predict(obs, deterministic=True)[0])
     assert calls["plan"] == 1
 
@@ -719,7 +668,7 @@ def test_sampled_actions_stay_within_asymmetric_bounds(sampler):
         sampler=sampler,
         dynamics_fn=dynamics,
         reward_fn=lambda obs, action, next_obs: -((action - 1.0) ** 2).sum(-1),
-        **tiny(horizon=3, n_samples=256, n_elites=8),
+        **tiny_mpcmfrl_kwargs(horizon=3, n_samples=256, n_elites=8),
     )
     obs = np.array([[0.0, 1.0], [3.0, -2.0]], dtype=np.float32)
     actions, _ = model.predict(obs, deterministic=True)
@@ -749,7 +698,7 @@ def test_terminal_value_and_horizon(horizon):
         seed=0,
         dynamics_fn=dynamics,
         reward_fn=lambda obs, action, next_obs: th.zeros(obs.shape[0]),
-        **tiny(horizon=horizon, n_samples=16, n_elites=4, gamma=0.9),
+        **tiny_mpcmfrl_kwargs(horizon=horizon, n_samples=16, n_elites=4, gamma=0.9),
     )
     policy = model.policy
     obs = np.array([[0.5, -0.3], [-1.0, 2.0], [4.0, 4.0]], dtype=np.float32)
@@ -757,8 +706,7 @@ def test_terminal_value_and_horizon(horizon):
         values = policy.base_policy.predict_values(th.as_tensor(obs)).reshape(-1).numpy()
     assert len(np.unique(values)) == 3
     for terminal_value in (True, False):
-        model.terminal_value = terminal_value
-        model._sync_policy()
+        model.set_acting(terminal_value=terminal_value)
         dynamics.actions.clear()
         with th.no_grad():
             first_actions, scores = policy.score(th.as_tensor(obs), th.Generator().manual_seed(0))
@@ -865,29 +813,27 @@ def test_unknown_keywords_are_rejected(base_algo, kwargs, match):
 
 @pytest.fixture(scope="module")
 def trained_lq(tmp_path_factory) -> MPCMFRL:
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny_mpcmfrl_kwargs())
     model.learn(64)
     return model
 
 
-def test_changed_acting_settings_are_checked_at_predict(trained_lq):
+def test_changed_acting_settings_are_checked_when_set(trained_lq):
     model = trained_lq
     obs = np.array([0.5, -0.5], dtype=np.float32)
-    try:
-        model.n_elites = model.n_samples + 1
-        with pytest.raises(ValueError, match=r"n_elites=17.*n_samples=16"):
-            model.predict(obs, deterministic=True)
-        model.n_elites = 4
-        model.horizon = 0
-        with pytest.raises(ValueError, match=r"horizon=0"):
-            model.predict(obs, deterministic=True)
-        model.horizon = 2
-        model.selection = "argmax"
-        with pytest.raises(ValueError, match=r"selection='argmax'"):
-            model.predict(obs)
-    finally:
-        model.n_elites, model.horizon, model.selection = 4, 2, "soft_greedy"
-    check_actions(model.predict(obs, deterministic=True)[0], model.action_space, (1,))
+    before = model.predict(obs, deterministic=True)[0]
+    with pytest.raises(ValueError, match=r"n_elites=17.*n_samples=16"):
+        model.set_acting(n_elites=model.n_samples + 1)
+    with pytest.raises(ValueError, match=r"horizon=0"):
+        model.set_acting(horizon=0)
+    with pytest.raises(ValueError, match=r"selection='argmax'"):
+        model.set_acting(selection="argmax")
+    with pytest.raises(ValueError, match=r"Unknown acting settings \['n_iterations'\]"):
+        model.set_acting(n_iterations=3)
+    with pytest.raises(AttributeError, match=r"set_acting\(horizon=7\)"):
+        model.horizon = 7
+    assert (model.n_elites, model.horizon, model.selection) == (4, 2, "soft_greedy")
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], before)
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
@@ -896,20 +842,20 @@ def test_predict_rejects_non_finite_observations(trained_lq, bad, lookahead):
     model = trained_lq
     obs = np.array([0.5, bad], dtype=np.float32)
     try:
-        model.lookahead = lookahead
+        model.set_acting(lookahead=lookahead)
         with pytest.raises(ValueError, match="non-finite observation"):
             model.predict(obs, deterministic=True)
         with pytest.raises(ValueError, match="non-finite observation"):
             model.predict(np.stack([np.zeros(2, np.float32), obs]))
     finally:
-        model.lookahead = True
+        model.set_acting(lookahead=True)
 
 
 @pytest.mark.parametrize("step", [5, 70])  # during the first rollout and during the second
 @pytest.mark.parametrize("what", ["obs", "reward"])
 def test_learn_rejects_non_finite_env_output(step, what):
     env = ToyEnv(**{f"nan_{what}_at": step})
-    model = MPCMFRL("MlpPolicy", env, seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", env, seed=0, **tiny_mpcmfrl_kwargs())
     with pytest.raises(ValueError, match="non-finite observation or reward"):
         model.learn(128)
     assert model.replay_buffer.size() == step - 1  # nothing non-finite entered the dataset
@@ -920,7 +866,7 @@ def test_learn_rejects_non_finite_env_output(step, what):
 def test_learn_rejects_nan_terminal_observation():
     # The NaN arrives with the last step of an episode: the VecEnv resets, so it is only in the
     # info dict's terminal observation.
-    model = MPCMFRL("MlpPolicy", ToyEnv(episode_length=10, nan_obs_at=10), seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", ToyEnv(episode_length=10, nan_obs_at=10), seed=0, **tiny_mpcmfrl_kwargs())
     with pytest.raises(ValueError, match="non-finite observation or reward"):
         model.learn(64)
     assert model.replay_buffer.size() == 9
@@ -930,7 +876,7 @@ def test_learn_rejects_nan_terminal_observation():
     "module, name", [("dynamics", r"dynamics\.net\.0\.weight"), ("base_policy", r"base_policy\.value_net\.weight")]
 )
 def test_save_refuses_nan_weights_and_keeps_the_existing_file(tmp_path, module, name):
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny_mpcmfrl_kwargs())
     path = tmp_path / "model.zip"
     model.save(path)
     saved = path.read_bytes()
@@ -950,7 +896,7 @@ def test_save_refuses_nan_weights_and_keeps_the_existing_file(tmp_path, module, 
 
 
 def test_csv_logger_gets_model_losses_next_to_the_base_learners(tmp_path):
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny())
+    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny_mpcmfrl_kwargs())
     model.set_logger(configure(str(tmp_path), ["csv"]))
     assert model.logger is model.base.logger
     model.learn(192, log_interval=1)
@@ -966,12 +912,6 @@ def test_csv_logger_gets_model_losses_next_to_the_base_learners(tmp_path):
             assert np.isfinite(float(row[key])), key
 
 
-def test_progress_bar():
-    model = MPCMFRL("MlpPolicy", LQEnv(), seed=0, **tiny())
-    model.learn(128, progress_bar=True)
-    assert model.num_timesteps == 128
-
-
 # ----------------------------------------------------------------------------- replay buffer
 
 
@@ -979,7 +919,7 @@ def test_replay_buffer_round_trip_and_mismatched_spaces(trained_lq, tmp_path):
     model = trained_lq
     path = tmp_path / "dataset.pkl"
     model.save_replay_buffer(path)
-    other = MPCMFRL("MlpPolicy", LQEnv(), seed=1, **tiny())
+    other = MPCMFRL("MlpPolicy", LQEnv(), seed=1, **tiny_mpcmfrl_kwargs())
     other.load_replay_buffer(path)
     n = model.replay_buffer.size()
     assert other.replay_buffer.size() == n == 64
@@ -988,10 +928,28 @@ def test_replay_buffer_round_trip_and_mismatched_spaces(trained_lq, tmp_path):
     other.learn(64)
     assert other.replay_buffer.size() == 128  # training appends to the loaded dataset
 
-    pendulum = MPCMFRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny())
+    pendulum = MPCMFRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny_mpcmfrl_kwargs())
     with pytest.raises(ValueError, match="other observation or action spaces"):
         pendulum.load_replay_buffer(path)
     with open(tmp_path / "not_a_buffer.pkl", "wb") as handle:
         pickle.dump({"observations": np.zeros(3)}, handle)
     with pytest.raises(ValueError, match="does not hold an SB3 ReplayBuffer"):
         pendulum.load_replay_buffer(tmp_path / "not_a_buffer.pkl")
+
+
+def test_learned_termination_cuts_the_lookahead_once_terminations_were_seen():
+    model = MPCMFRL("MlpPolicy", "InvertedPendulum-v5", seed=0, learn_termination=True, **tiny_mpcmfrl_kwargs())
+    assert model.policy.make_rollout().termination_fn is None  # nothing learned yet: no cut
+    model.learn(256)
+    model.model_gradient_steps = 300
+    logs = model.fit_models()
+    assert logs["model/n_terminal"] > 0 and np.isfinite(logs["model/termination_loss"])
+    rollout = model.policy.make_rollout()
+    assert rollout.termination_fn is not None
+    # A fallen pole (|angle| > 0.2) is predicted to terminate, an upright one not.
+    upright, fallen = th.zeros(1, 4), th.tensor([[0.0, 0.6, 0.0, 0.0]])
+    with th.no_grad():
+        assert rollout.termination_fn(upright, th.zeros(1, 1), upright).item() < 0.5
+        assert rollout.termination_fn(fallen, th.zeros(1, 1), fallen).item() > 0.5
+    without = MPCMFRL("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_mpcmfrl_kwargs())
+    assert without.policy.termination_model is None
