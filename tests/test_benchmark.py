@@ -295,6 +295,9 @@ def test_acting_settings_change_through_set_acting_and_come_back():
         def set_acting(self, **settings: Any) -> None:
             self.calls.append(settings)
 
+        def acting_settings(self) -> dict[str, Any]:
+            return {"lookahead": self.lookahead, "sampler": self.sampler}
+
     model = Model()
     with protocol.acting(model, {"lookahead": False, "sampler": "uniform"}):
         assert model.calls == [{"lookahead": False, "sampler": "uniform"}]
@@ -304,11 +307,9 @@ def test_acting_settings_change_through_set_acting_and_come_back():
     assert len(model.calls) == 2  # no settings: no call
 
 
-def test_mpcmfrl_run_evaluates_every_ablation_on_one_training_run(tmp_path, monkeypatch):
+def test_mpcmfrl_run_evaluates_every_ablation_on_one_training_run(tmp_path):
     from sb3_dvpmc import MPCMFRL
 
-    if not hasattr(MPCMFRL, "set_acting"):  # until the core provides it: the attribute assignment it replaces
-        monkeypatch.setattr(MPCMFRL, "set_acting", lambda self, **s: self.__dict__.update(s), raising=False)
     tiny = {"n_steps": 64, "batch_size": 32, "n_critic_updates": 2, "n_samples": 8, "n_elites": 2, "horizon": 2}
     cfg = protocol.RunConfig("mpcmfrl", 0, "Reacher-v5", 256, 128, 1, str(tmp_path), {**tiny, "model_gradient_steps": 5}, True)
     protocol.run_one(cfg)

@@ -8,8 +8,10 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import optuna
 import pytest
@@ -20,6 +22,8 @@ from torch import nn
 
 import sb3_dvpmc
 from sb3_dvpmc import zoo
+from sb3_dvpmc.common.frame import ModelFrame
+from sb3_dvpmc.common.models import DynamicsModel
 from sb3_dvpmc.diagnose import horizon_errors, open_loop_predictions, predictive_model
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -143,12 +147,10 @@ def test_record_video_writes_a_video(trained: dict[str, Any], tmp_path: Path) ->
 
 
 def test_diagnose_writes_its_png(trained: dict[str, Any], tmp_path: Path) -> None:
-    if trained["algo"] != "dvpmc":
-        pytest.skip("the diagnostic needs a policy with a PredictiveModel (DVPMC)")
     out = tmp_path / "diagnostic.png"
     result = run_module(
         "sb3_dvpmc.diagnose",
-        *("--algo", "dvpmc", "--env", trained["env"], "-f", "logs", "--horizon", "4", "-n", "200", "-o", str(out)),
+        *("--algo", trained["algo"], "--env", trained["env"], "-f", "logs", "--horizon", "4", "-n", "200", "-o", str(out)),
         cwd=trained["workdir"],
     )
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -481,39 +483,50 @@ def test_missing_hyperparams_file_is_named(tmp_path: Path, monkeypatch: pytest.M
 
 
 # ----------------------------------------------------------------------------- diagnostic internals
-class ShiftModel(nn.Module):
-    """A stand-in predictive model ``s' = s + a + bias`` (state and action of the same size)."""
+class ShiftModel(DynamicsModel):
+    """A stand-in dynamics model ``s' = s + a + bias`` (state and action of the same size)."""
 
     def __init__(self, bias: float) -> None:
-        super().__init__()
+        super().__init__(2, 2)
         self.bias = nn.Parameter(th.tensor(bias))
 
     def forward(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
         return obs + action + self.bias
+
+    def predict_normalized(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
+        return action + self.bias
+
+    def loss(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        return th.zeros(())
+
+
+def shift_agent(bias: float) -> SimpleNamespace:
+    """What the diagnostic needs of a policy: a dynamics model and its frame."""
+    return SimpleNamespace(dynamics=ShiftModel(bias), frame=ModelFrame(gym.spaces.Box(-1.0, 1.0, (2,)), 2, raw=False))
 
 
 def test_open_loop_predictions_and_errors() -> None:
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, (30, 2)).astype(np.float32)
     states = np.concatenate([np.zeros((1, 2)), np.cumsum(actions, axis=0)]).astype(np.float32)  # s' = s + a
-    exact = open_loop_predictions(ShiftModel(0.0), states, actions, horizon=5)
+    exact = open_loop_predictions(shift_agent(0.0), states, actions, horizon=5)
     assert exact.shape == (26, 5, 2)
     np.testing.assert_allclose(exact[3, 4], states[8], atol=1e-5)
     np.testing.assert_allclose(horizon_errors(states, exact), 0.0, atol=1e-5)
     # A biased model drifts open loop: its error after k steps is k * bias.
-    biased = horizon_errors(states, open_loop_predictions(ShiftModel(0.1), states, actions, horizon=5))
+    biased = horizon_errors(states, open_loop_predictions(shift_agent(0.1), states, actions, horizon=5))
     np.testing.assert_allclose(biased * states.std(axis=0), 0.1 * np.arange(1, 6)[:, None].repeat(2, axis=1), rtol=1e-4)
     with pytest.raises(ValueError, match="too short for horizon=31"):
-        open_loop_predictions(ShiftModel(0.0), states, actions, horizon=31)
+        open_loop_predictions(shift_agent(0.0), states, actions, horizon=31)
 
 
 def test_predictive_model_refuses_agents_without_one() -> None:
     from stable_baselines3 import SAC
 
-    with pytest.raises(ValueError, match="SAC has no learned predictive model to diagnose"):
+    with pytest.raises(ValueError, match="SAC has no learned dynamics model to diagnose"):
         predictive_model(SAC("MlpPolicy", "Pendulum-v1", buffer_size=10))
     dvpmc = sb3_dvpmc.DVPMC("MlpPolicy", ENV_ID, buffer_size=10)
-    assert predictive_model(dvpmc) is dvpmc.policy.dynamics
+    assert predictive_model(dvpmc) is dvpmc.policy
 
 
 # ----------------------------------------------------------------------------- slow checks

@@ -142,7 +142,7 @@ def acting(model: Any, settings: dict[str, Any]) -> Iterator[None]:
     :param model: A trained model.
     :param settings: Acting settings; empty: no change.
     """
-    previous = {key: getattr(model, key) for key in settings}
+    previous = {key: model.acting_settings()[key] for key in settings}
     if settings:
         model.set_acting(**settings)
     try:
