@@ -57,16 +57,6 @@ def _check_gaussian(smoothing: Any, init_std: Any, min_std: Any) -> None:
         raise _bad("min_std", min_std, f"it must be in [0, init_std={init_std}]")
 
 
-def _check_elite_search(settings: Any) -> None:
-    # The settings CEM and iCEM share: population, elites, iterations and the sampling Gaussian.
-    _check_int("population_size", settings.population_size)
-    if not _is_int(settings.n_elites) or not 1 <= settings.n_elites <= settings.population_size:
-        requirement = f"it must be an integer between 1 and population_size={settings.population_size}"
-        raise _bad("n_elites", settings.n_elites, requirement)
-    _check_int("n_iterations", settings.n_iterations)
-    _check_gaussian(settings.smoothing, settings.init_std, settings.min_std)
-
-
 @dataclasses.dataclass(frozen=True)
 class PlannerSettings:
     """
@@ -130,7 +120,12 @@ class CEMSettings(PlannerSettings):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _check_elite_search(self)
+        _check_int("population_size", self.population_size)
+        if not _is_int(self.n_elites) or not 1 <= self.n_elites <= self.population_size:
+            requirement = f"it must be an integer between 1 and population_size={self.population_size}"
+            raise _bad("n_elites", self.n_elites, requirement)
+        _check_int("n_iterations", self.n_iterations)
+        _check_gaussian(self.smoothing, self.init_std, self.min_std)
 
     def max_proposals(self) -> int:
         return self.population_size - 1  # candidate 0 is the current mean
@@ -189,36 +184,24 @@ class MPPISettings(PlannerSettings):
 
 
 @dataclasses.dataclass(frozen=True)
-class ICEMSettings(PlannerSettings):
+class ICEMSettings(CEMSettings):
     """
-    Settings of :class:`ICEMPlanner`.
+    Settings of :class:`ICEMPlanner`: those of :class:`CEMSettings` (``population_size`` is the
+    first iteration's), a wider ``init_std`` (0.5) and
 
-    :param horizon: Planning horizon H, at least 1.
-    :param population_size: Sequences of the first iteration, at least 1.
-    :param n_elites: Elites per iteration, between 1 and ``population_size``.
-    :param n_iterations: Iterations per action, at least 1.
     :param decay: Population decay factor gamma >= 1 (1: constant population).
     :param keep_elites: Fraction xi of the elites carried to the next iteration and env step, in ``[0, 1]``.
     :param noise_beta: Colour beta >= 0 of the sampling noise (0: white; the paper: 2 to 2.5).
-    :param smoothing: Momentum alpha of the mean and std updates, in ``[0, 1)``.
-    :param init_std: Initial standard deviation, in units of the normalised action range ``[-1, 1]``.
-    :param min_std: Lower bound on the standard deviation, in ``[0, init_std]``.
     """
 
     name: ClassVar[str] = "icem"
-    population_size: int = 256
-    n_elites: int = 25
-    n_iterations: int = 3
+    init_std: float = 0.5
     decay: float = 1.25
     keep_elites: float = 0.3
     noise_beta: float = 2.0
-    smoothing: float = 0.1
-    init_std: float = 0.5
-    min_std: float = 0.05
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _check_elite_search(self)
         if not _is_real(self.decay) or self.decay < 1.0:
             raise _bad("decay", self.decay, "it must be a finite number >= 1")
         if not _is_real(self.keep_elites) or not 0.0 <= self.keep_elites <= 1.0:
