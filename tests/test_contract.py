@@ -13,7 +13,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-from stable_baselines3.common.callbacks import CallbackList, EvalCallback
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.utils import set_random_seed
@@ -324,9 +325,52 @@ def test_acting_settings_survive_save_load(config, saved, obs5, tmp_path):
     np.testing.assert_allclose(predict(loaded, obs5), expected, atol=1e-6)
 
 
+# ------------------------------------------------------------------------------ torch threads
+
+
+class ThreadsSeen(BaseCallback):
+    """Records torch's thread count at every step of learn()."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: set[int] = set()
+
+    def _on_step(self) -> bool:
+        self.seen.add(th.get_num_threads())
+        return True
+
+
+@pytest.mark.parametrize("num_threads", [2, None])
+def test_learn_and_predict_run_with_num_threads_and_restore_torchs_setting(config, num_threads, obs5):
+    model = config.make(num_threads=num_threads)
+    before = th.get_num_threads()
+    seen = ThreadsSeen()
+    model.learn(config.rollout_steps, callback=seen)
+    assert seen.seen == {before if num_threads is None else num_threads}
+    assert th.get_num_threads() == before
+    called = []
+    original = model.policy.predict
+
+    def spy(*args: Any, **kwargs: Any) -> Any:
+        called.append(th.get_num_threads())
+        return original(*args, **kwargs)
+
+    model.policy.predict = spy  # type: ignore[method-assign]
+    model.predict(obs5, deterministic=True)
+    assert called == [before if num_threads is None else num_threads] and th.get_num_threads() == before
+
+
 # ------------------------------------------------------------------------------ bad settings
 
-BAD_SETTINGS = ["gamma-twice", "planner-twice", "horizon-twice", "unknown-planner", "horizon-0", "bad-ensemble-kwargs"]
+BAD_SETTINGS = [
+    "gamma-twice",
+    "planner-twice",
+    "horizon-twice",
+    "unknown-planner",
+    "horizon-0",
+    "bad-ensemble-kwargs",
+    "num-threads-0",
+]
 
 
 def bad_setting(config: AlgoConfig, case: str) -> tuple[dict[str, Any], list[str]]:
@@ -342,6 +386,7 @@ def bad_setting(config: AlgoConfig, case: str) -> tuple[dict[str, Any], list[str
         "horizon-twice": ({"policy_kwargs": {**policy_kwargs, "horizon": 4}}, ["horizon", "policy_kwargs"]),
         "unknown-planner": ({config.planner_key: "no_such_planner"}, ["no_such_planner"]),
         "horizon-0": ({"horizon": 0}, ["horizon"]),
+        "num-threads-0": ({"num_threads": 0}, ["num_threads"]),
         "bad-ensemble-kwargs": (
             ({"ensemble_kwargs": {"n_members": 0, "n_particles": 2}}, ["n_members"])
             if config.ensemble

@@ -1,5 +1,7 @@
 """Small helpers shared by the algorithms."""
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import torch as th
@@ -93,3 +95,31 @@ class ActingMixin:
         acting = {**self._acting, **settings}
         self._apply_acting(acting)
         self._acting = acting
+
+
+def check_num_threads(algo: str, num_threads: Any) -> None:
+    """Raise a ``ValueError`` unless ``num_threads`` is ``None`` or an integer >= 1."""
+    if num_threads is not None and (not isinstance(num_threads, int) or isinstance(num_threads, bool) or num_threads < 1):
+        raise ValueError(
+            f"Invalid {algo} parameter num_threads={num_threads!r}: it must be an integer >= 1 or None (torch's own setting)"
+        )
+
+
+@contextmanager
+def torch_threads(num_threads: int | None) -> Iterator[None]:
+    """
+    Run the block with ``num_threads`` torch threads and restore the previous count after it.
+    Planning runs many small matrix products, which lose to thread contention as soon as another
+    process shares the cores (see the README); ``None`` leaves torch's setting alone.
+
+    :param num_threads: Threads inside the block, or ``None``.
+    """
+    previous = th.get_num_threads()
+    if num_threads is None or num_threads == previous:
+        yield
+        return
+    th.set_num_threads(num_threads)
+    try:
+        yield
+    finally:
+        th.set_num_threads(previous)

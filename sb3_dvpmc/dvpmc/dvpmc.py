@@ -26,7 +26,14 @@ from sb3_dvpmc.common.model_fitting import fit_transition_models, validation_spl
 from sb3_dvpmc.common.planners import PLANNER_SETTINGS, PlannerSettings, planner_settings
 from sb3_dvpmc.common.prior import fit_prior
 from sb3_dvpmc.common.rollout import OBJECTIVES, TransitionFn
-from sb3_dvpmc.common.utils import ActingMixin, ActingSetting, check_finite_weights, check_not_in_policy_kwargs
+from sb3_dvpmc.common.utils import (
+    ActingMixin,
+    ActingSetting,
+    check_finite_weights,
+    check_not_in_policy_kwargs,
+    check_num_threads,
+    torch_threads,
+)
 from sb3_dvpmc.dvpmc.policies import DVPMCPolicy, MlpPolicy, MultiInputPolicy, PlannerState
 
 SelfDVPMC = TypeVar("SelfDVPMC", bound="DVPMC")
@@ -141,6 +148,9 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         it is handed to a new member at every step; ``"mean"``: no sampling, the mean over members)
         and ``uncertainty_penalty`` (0.0, lambda of the score mean - lambda * std over the particles'
         returns). Planning costs about ``n_particles`` times the deterministic model's.
+    :param num_threads: Torch threads while DVPMC learns and predicts (restored after each call);
+        ``None`` leaves torch's setting. One thread is the default because planning runs many small
+        matrix products, which lose badly to thread contention when another process shares the cores.
     :param policy_kwargs: The policy's network settings (``dynamics_net_arch``, ``value_net_arch``,
         ``reward_net_arch``, ``termination_net_arch``, ``prior_net_arch``, ``prior_noise_std``,
         ``activation_fn``, ``batch_norm``, ``compile_models``, ``optimizer_class``, ``optimizer_kwargs``);
@@ -198,6 +208,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         prior_fraction: float = 0.0,
         dynamics_model: str = "deterministic",
         ensemble_kwargs: dict[str, Any] | None = None,
+        num_threads: int | None = 1,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -244,6 +255,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             planner_seed=seed,
         )
         check_not_in_policy_kwargs("DVPMC", own, policy_kwargs)
+        check_num_threads("DVPMC", num_threads)
         if dynamics_model == "ensemble" and (policy_kwargs or {}).get("batch_norm"):
             raise ValueError(
                 "Invalid DVPMC hyperparameter: policy_kwargs batch_norm=True is not supported with dynamics_model='ensemble'"
@@ -287,6 +299,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             support_multi_env=True,
         )
         self._acting = acting
+        self.num_threads = num_threads
         self.objective = objective
         self.model_train_freq = model_train_freq
         self.model_gradient_steps = model_gradient_steps
@@ -600,14 +613,29 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfDVPMC:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
+        with torch_threads(self.num_threads):
+            return super().learn(
+                total_timesteps=total_timesteps,
+                callback=callback,
+                log_interval=log_interval,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: PlannerState | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, PlannerState]:
+        """
+        Plan an action (see :meth:`~sb3_dvpmc.dvpmc.policies.DVPMCPolicy.predict`): pass the returned
+        planner memory back as ``state`` with the next call; ``state=None`` is a fresh env.
+        """
+        with torch_threads(self.num_threads):
+            return self.policy.predict(observation, state, episode_start, deterministic)
 
     def save(
         self,

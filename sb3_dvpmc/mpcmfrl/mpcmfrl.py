@@ -24,7 +24,14 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
 from sb3_dvpmc.common.ensemble import check_ensemble_settings
 from sb3_dvpmc.common.model_fitting import fit_transition_models
-from sb3_dvpmc.common.utils import ActingMixin, ActingSetting, check_finite_weights, check_not_in_policy_kwargs
+from sb3_dvpmc.common.utils import (
+    ActingMixin,
+    ActingSetting,
+    check_finite_weights,
+    check_not_in_policy_kwargs,
+    check_num_threads,
+    torch_threads,
+)
 from sb3_dvpmc.mpcmfrl.policies import DynamicsFn, LookaheadSettings, MPCMFRLPolicy, RewardFn
 
 SelfMPCMFRL = TypeVar("SelfMPCMFRL", bound="MPCMFRL")
@@ -171,7 +178,11 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
         observations, env-unit actions); replaces the learned dynamics model.
     :param reward_fn: Known reward ``fn(obs, action, next_obs) -> (batch,)``; replaces the learned
         reward model.
-    :param policy_kwargs: Keyword arguments of the base learner's policy.
+    :param num_threads: Torch threads while MPCMFRL learns and predicts (restored after each call);
+        ``None`` leaves torch's setting. One thread is the default: the lookahead's small matrix
+        products lose badly to thread contention when another process shares the cores.
+    :param policy_kwargs: Keyword arguments of the base learner's policy (its network settings; MPCMFRL's
+        and the base learner's own settings given there raise a ``ValueError``).
     :param tensorboard_log: The log location for TensorBoard (if None, no logging).
     :param verbose: Verbosity level: 0 none, 1 info, 2 debug.
     :param seed: Seed for the pseudo random generators (also seeds deterministic lookahead).
@@ -221,6 +232,7 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
         reward_net_arch: list[int] | None = None,
         dynamics_fn: DynamicsFn | None = None,
         reward_fn: RewardFn | None = None,
+        num_threads: int | None = 1,
         policy_kwargs: dict[str, Any] | None = None,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -253,6 +265,7 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
             if name not in ("self", "policy", "env", "policy_kwargs", "_init_setup_model"):
                 own[name] = base_kwargs.get(name, parameter.default)
         check_not_in_policy_kwargs("MPCMFRL", own, policy_kwargs)
+        check_num_threads("MPCMFRL", num_threads)
         for name, value in (
             ("dataset_size", dataset_size),
             ("model_gradient_steps", model_gradient_steps),
@@ -282,6 +295,7 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
         self.base_algo = base_class
         self.base_kwargs = dict(base_kwargs)
         self._acting = acting
+        self.num_threads = num_threads
         self.dynamics_model = dynamics_model
         self.ensemble_kwargs = ensemble_kwargs
         self.learn_termination = learn_termination
@@ -510,14 +524,15 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
             callback = CallbackList(callback)
         elif callback is not None and not isinstance(callback, BaseCallback):
             callback = ConvertCallback(callback)
-        self.base.learn(
-            total_timesteps,
-            callback=_MPCMFRLCallback(self, callback),
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
+        with torch_threads(self.num_threads):
+            self.base.learn(
+                total_timesteps,
+                callback=_MPCMFRLCallback(self, callback),
+                log_interval=log_interval,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
         self.num_timesteps = self.base.num_timesteps
         return self
 
@@ -539,7 +554,8 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
         ``save()``/``load()``.
         """
         self.policy.frame.sync(self.get_vec_normalize_env())
-        return self.policy.predict(observation, state, episode_start, deterministic)
+        with torch_threads(self.num_threads):
+            return self.policy.predict(observation, state, episode_start, deterministic)
 
     # ------------------------------------------------------------ persistence
     def save(
