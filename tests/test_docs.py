@@ -35,3 +35,18 @@ def test_every_picture_referenced_by_the_docs_exists() -> None:
     for page in DOCS.glob("*.md"):
         for target in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", page.read_text()):
             assert (page.parent / target).is_file(), f"{page.name} shows {target}, which does not exist"
+
+
+def test_sources_are_cited_by_their_authors_not_by_a_file_number() -> None:
+    # "seed 000" or "the seed's" named our own copies of the papers, which no reader can look up.
+    pattern = re.compile(r"\bseed 00\d\b|\bthe seed's\b|\bseed paper\b", re.IGNORECASE)
+    files = [REPO_ROOT / "README.md", *DOCS.glob("*.md"), *(REPO_ROOT / "hyperparams").glob("*.yml")]
+    files += [*(REPO_ROOT / "sb3_dvpmc").rglob("*.py"), *(REPO_ROOT / "tests").glob("*.py")]
+    offenders = [
+        f"{path.relative_to(REPO_ROOT)}:{number}"
+        for path in files
+        if path.name != "test_docs.py"
+        for number, line in enumerate(path.read_text().splitlines(), 1)
+        if pattern.search(line)
+    ]
+    assert not offenders, offenders

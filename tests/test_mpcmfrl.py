@@ -1,5 +1,5 @@
 """
-Fast tests of MPCMFRL (seed 001, "Model-based Lookahead Reinforcement Learning"): soft-greedy
+Fast tests of MPCMFRL (Hong, Pajarinen & Peters, "Model-based Lookahead Reinforcement Learning", 2019): soft-greedy
 selection (Eq. 7), trajectory scoring (Eq. 6), lookahead with a known model, learning, saving,
 vec envs and VecNormalize, the dataset, model fitting, acting options, logging and bad input.
 """

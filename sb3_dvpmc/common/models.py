@@ -136,7 +136,7 @@ class PredictiveModel(DynamicsModel):
     Deterministic one-step predictive model :math:`\\hat f^\\phi(s_t, u_t) = \\Delta \\hat s_{t+1}`.
 
     Antonyshyn & Givigi, "Deep Model-Based Reinforcement Learning for Predictive Control of Robotic
-    Systems with Dense and Sparse Rewards" (J Intell Robot Syst 2024), Sec. IV.a and Algorithm 1
+    Systems with Dense and Sparse Rewards" (J Intell Robot Syst 2024), Algorithm 1
     lines 18-19: an MLP with ReLU activations and optional batch normalisation maps the state and
     action to the state difference, trained with the MSE of line 19 and Adam.
 
@@ -237,7 +237,7 @@ class TerminationModel(nn.Module):
 
 class ValueModel(nn.Module):
     """
-    State-value function :math:`\\hat V^\\theta(s)` (Antonyshyn & Givigi 2024, Sec. IV.b and Algorithm 1 line 16).
+    State-value function :math:`\\hat V^\\theta(s)` (Antonyshyn & Givigi 2024, Algorithm 1 line 16).
 
     :param obs_dim: Size of the observation.
     :param net_arch: Hidden layer widths.

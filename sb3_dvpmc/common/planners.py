@@ -387,7 +387,7 @@ class CEMPlanner(BasePlanner):
     """
     Cross-Entropy Method over action sequences (Antonyshyn & Givigi, "Deep Model-Based Reinforcement
     Learning for Predictive Control of Robotic Systems with Dense and Sparse Rewards", J Intell Robot
-    Syst 2024, Sec. IV.c and Algorithm 1 line 11).
+    Syst 2024, Algorithm 1 line 11).
 
     Each iteration samples ``population_size`` sequences from a diagonal Gaussian, clipped to the
     action bounds, scores them, and refits mean and standard deviation to the ``n_elites`` best,
