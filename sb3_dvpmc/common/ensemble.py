@@ -153,8 +153,6 @@ class ProbabilisticEnsemble(DynamicsModel):
         uncertainty_penalty: float = 0.0,
     ) -> None:
         super().__init__(obs_dim, action_dim, fixed_dim)
-        if n_members < 1:
-            raise ValueError(f"Invalid n_members={n_members!r}: it must be an integer >= 1")
         planning = dict(n_particles=n_particles, propagation=propagation, uncertainty_penalty=uncertainty_penalty)
         check_ensemble_settings("ensemble", dict(n_members=n_members, **planning))
         self.n_members = n_members

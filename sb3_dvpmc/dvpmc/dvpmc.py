@@ -236,7 +236,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             n_iterations=n_iterations,
             planner_kwargs=dict(planner_kwargs or {}),
         )
-        self.planner_settings = dvpmc_planner_settings(acting)
+        dvpmc_planner_settings(acting)  # fails here, before any env is built
         try:
             ensemble_settings = check_ensemble_settings(dynamics_model, ensemble_kwargs)
         except ValueError as error:
@@ -385,7 +385,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             user_kwargs,
             gamma=self.gamma,
             objective=self.objective,
-            planner=self.planner_settings,
+            planner=dvpmc_planner_settings(self._acting),
             model_learning_rate=self.model_learning_rate,
             reward_fn=self.reward_fn,
             termination_fn=self.termination_fn,
@@ -402,8 +402,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         self._attach_goal_reward()
 
     def _apply_acting(self, acting: dict[str, Any]) -> None:
-        self.planner_settings = dvpmc_planner_settings(acting)
-        self.policy.set_planner(self.planner_settings)
+        self.policy.set_planner(dvpmc_planner_settings(acting))
         self._planner_state = None  # the training memory was made for the old settings
 
     def _attach_goal_reward(self) -> None:

@@ -203,15 +203,14 @@ class DVPMCPolicy(BasePolicy):
     def set_planner(self, settings: PlannerSettings) -> None:
         """Plan with a new planner of ``settings`` from now on (memories of other settings start afresh)."""
         self.planner: BasePlanner = make_planner(settings, self.action_dim)
-        self.planner_settings = settings
 
     @property
     def n_proposals(self) -> int:
         """Sequences per env that the policy prior proposes to the planner at every call."""
-        population = int(getattr(self.planner_settings, "population_size", 0))
+        population = int(getattr(self.planner.settings, "population_size", 0))
         if self.prior is None or population < 2:
             return 0
-        return min(max(1, round(self.prior_fraction * population)), self.planner_settings.max_proposals())
+        return min(max(1, round(self.prior_fraction * population)), self.planner.settings.max_proposals())
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -219,7 +218,7 @@ class DVPMCPolicy(BasePolicy):
             dict(
                 gamma=self.gamma,
                 objective=self.objective,
-                planner=self.planner_settings,
+                planner=self.planner.settings,
                 dynamics_net_arch=self.dynamics_net_arch,
                 value_net_arch=self.value_net_arch,
                 reward_net_arch=self.reward_net_arch,

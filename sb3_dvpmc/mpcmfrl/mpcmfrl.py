@@ -253,7 +253,7 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
             lookahead=lookahead,
             planner_kwargs=dict(planner_kwargs) if isinstance(planner_kwargs, dict) else planner_kwargs,
         )
-        self.lookahead_settings = LookaheadSettings(**acting)
+        LookaheadSettings(**acting)  # fails here, before any env is built
         try:
             check_ensemble_settings(dynamics_model, ensemble_kwargs)
         except ValueError as error:
@@ -391,7 +391,7 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
             self.observation_space,
             self.action_space,  # type: ignore[arg-type]
             base_policy=base_policy,
-            settings=self.lookahead_settings,
+            settings=LookaheadSettings(**self._acting),
             gamma=self.base.gamma,
             lookahead_seed=0 if self.seed is None else int(self.seed),
             dynamics_model=self.dynamics_model,
@@ -538,8 +538,7 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
 
     # ----------------------------------------------------------------- acting
     def _apply_acting(self, acting: dict[str, Any]) -> None:
-        self.lookahead_settings = LookaheadSettings(**acting)
-        self.policy.settings = self.lookahead_settings
+        self.policy.settings = LookaheadSettings(**acting)
 
     def predict(
         self,
