@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.buffers import NStepReplayBuffer
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_dvpmc import DVPMC
 
-from .helpers import ToyEnv, tiny_dvpmc_kwargs
+from .helpers import PointGoalEnv, ToyEnv, tiny_dvpmc_kwargs
 
 BOX_OBS = spaces.Box(-1.0, 1.0, (3,), np.float32)
 BOX_ACT = spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -69,6 +70,17 @@ def test_her_on_an_env_without_compute_reward_is_rejected():
         DVPMC("MultiInputPolicy", ToyEnv(DICT_OBS, BOX_ACT), replay_buffer_class=HerReplayBuffer)
 
 
+def test_n_step_targets_on_goal_based_tasks_are_rejected():
+    with pytest.raises(ValueError, match=r"n-step TD targets \(n_steps=3.*Box observations only"):
+        DVPMC("MultiInputPolicy", PointGoalEnv(), replay_buffer_class=HerReplayBuffer, n_steps=3)
+
+
+def test_n_step_buffer_with_another_gamma_is_rejected():
+    # The buffer's returns would be discounted with 0.99, the bootstrap with 0.9.
+    with pytest.raises(ValueError, match=r"gamma=0\.99.*algorithm's gamma is 0\.9"):
+        DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), gamma=0.9, replay_buffer_class=NStepReplayBuffer)
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
@@ -94,6 +106,8 @@ def test_her_on_an_env_without_compute_reward_is_rejected():
         ({"validation_fraction": 1.0}, r"validation_fraction=1\.0"),
         ({"gamma": 1.5}, r"gamma=1\.5"),
         ({"tau": 0.0}, r"tau=0\.0"),
+        ({"n_steps": 0}, r"n_steps=0"),
+        ({"n_steps": 2.0}, r"n_steps=2\.0"),
     ],
 )
 def test_invalid_hyperparameters_are_rejected(kwargs, match):

@@ -168,3 +168,18 @@ def test_truncations_alone_do_not_enable_termination_model():
     model.train(gradient_steps=1, batch_size=4)
     assert not model.policy.termination_seen
     assert "model/termination_loss" not in model.logger.name_to_value
+
+
+@pytest.mark.parametrize("n_steps", [1, 3])
+def test_n_step_targets_converge_to_the_discounted_value(n_steps):
+    """
+    C loops on itself with reward 1, truncated every 10 steps: V(C) = 1 / (1 - gamma) = 5 for any n.
+    A 3-step return bootstrapped with gamma instead of gamma**3 would settle near
+    (1 + gamma + gamma**2) / (1 - gamma) = 12.2.
+    """
+    model = make_model(learning_rate=3e-3, tau=0.05, n_steps=n_steps)
+    assert model.replay_buffer.__class__.__name__ == ("NStepReplayBuffer" if n_steps > 1 else "ReplayBuffer")
+    episode = [(C, C, 1.0, False, False)] * 9 + [(C, C, 1.0, True, True)]
+    fill(model, episode, copies=10)
+    model.train(gradient_steps=1500, batch_size=32)
+    assert values(model)[C] == pytest.approx(CLOSED_FORM[C], abs=0.4)

@@ -1,7 +1,10 @@
-"""Read the stored transitions of an SB3 replay buffer as one flat dataset."""
+"""Read the stored transitions of an SB3 replay buffer as one flat dataset, and check n-step buffers."""
+
+from typing import Any
 
 import numpy as np
-from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from gymnasium import spaces
+from stable_baselines3.common.buffers import DictReplayBuffer, NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_dvpmc.common.goals import flatten_goal_obs
@@ -65,3 +68,39 @@ def buffer_transitions(
         "rewards": rewards.reshape(n),
         "terminated": flat(dones * (1 - timeouts)).reshape(n),
     }
+
+
+def check_n_step_buffer(
+    n_steps: int,
+    gamma: float,
+    observation_space: spaces.Space,
+    replay_buffer_class: type[ReplayBuffer] | None,
+    replay_buffer_kwargs: dict[str, Any] | None,
+) -> None:
+    """
+    Refuse n-step settings whose TD targets would be wrong, before any training starts.
+
+    SB3's ``NStepReplayBuffer`` discounts its n-step returns with its own ``gamma`` (0.99 unless
+    given); a value target bootstrapped with another discount would be biased without a warning.
+    Goal-based Dict observations have no n-step buffer in SB3 (``HerReplayBuffer`` relabels single
+    transitions).
+
+    :param n_steps: The algorithm's ``n_steps``.
+    :param gamma: The algorithm's discount factor.
+    :param observation_space: The env's observation space.
+    :param replay_buffer_class: The user's replay buffer class, if any.
+    :param replay_buffer_kwargs: The user's replay buffer keyword arguments, if any.
+    """
+    kwargs = replay_buffer_kwargs or {}
+    n_step_class = replay_buffer_class is not None and issubclass(replay_buffer_class, NStepReplayBuffer)
+    if (n_steps > 1 or n_step_class) and isinstance(observation_space, spaces.Dict):
+        raise ValueError(
+            f"n-step TD targets (n_steps={n_steps}, replay_buffer_class={getattr(replay_buffer_class, '__name__', None)}) "
+            "are supported for Box observations only: SB3 has no n-step buffer for Dict observations."
+        )
+    if n_step_class and kwargs.get("gamma", 0.99) != gamma:
+        raise ValueError(
+            f"NStepReplayBuffer discounts with replay_buffer_kwargs gamma={kwargs.get('gamma', 0.99)!r} but the "
+            f"algorithm's gamma is {gamma!r}: set the same gamma in both (or pass n_steps=... and no "
+            "replay_buffer_class, which configures the buffer)."
+        )

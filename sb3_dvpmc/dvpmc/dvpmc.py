@@ -20,6 +20,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
+from sb3_dvpmc.common.buffer_utils import check_n_step_buffer
 from sb3_dvpmc.common.ensemble import check_ensemble_settings
 from sb3_dvpmc.common.goals import GoalReward, check_goal_env, check_goal_spaces, flatten_goal_obs, is_goal_based
 from sb3_dvpmc.common.model_fitting import fit_transition_models, validation_split
@@ -110,6 +111,11 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         ``HerReplayBuffer`` for goal-based tasks).
     :param replay_buffer_kwargs: Keyword arguments of the replay buffer.
     :param optimize_memory_usage: SB3's memory-efficient replay buffer variant.
+    :param n_steps: Real transitions per TD target of the value model: with ``n_steps > 1`` SB3's
+        ``NStepReplayBuffer`` samples n-step returns, and the target bootstraps with
+        :math:`\\gamma^k V_{target}(s_{t+k})`, :math:`k \\le n` cut at the episode's end (Sutton & Barto,
+        "Reinforcement Learning: An Introduction", 2nd ed. 2018, Sec. 7.1,
+        http://incompleteideas.net/book/the-book-2nd.html). Box observations only, as in SB3.
     :param planner: Planner name: ``"cem"`` (the paper's), ``"mppi"``, ``"icem"`` or ``"random"`` (random shooting; see
         :mod:`sb3_dvpmc.common.planners` and ``docs/dvpmc.md``).
     :param objective: Trajectory score, ``"reward_value"`` (default), ``"value"`` (the paper's) or
@@ -197,6 +203,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         optimize_memory_usage: bool = False,
+        n_steps: int = 1,
         planner: str = "cem",
         objective: str = "reward_value",
         horizon: int = 10,
@@ -236,6 +243,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             tau=tau,
             prior_fraction=prior_fraction,
             prior_objective=prior_objective,
+            n_steps=n_steps,
         )
         acting = dict(
             planner=planner,
@@ -276,6 +284,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         if env is not None and _init_setup_model:
             env = maybe_make_env(env, verbose)
             self._check_spaces(env.observation_space, env.action_space, replay_buffer_class)
+            check_n_step_buffer(n_steps, gamma, env.observation_space, replay_buffer_class, replay_buffer_kwargs)
             if is_goal_based(env.observation_space, replay_buffer_class):
                 check_goal_env(env)
                 if reward_fn is not None:
@@ -298,6 +307,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=replay_buffer_kwargs,
             optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
             policy_kwargs=policy_kwargs,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
@@ -362,6 +372,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             raise bad("prior_fraction", "it must be in [0, 1) (0 disables the policy prior)")
         if params["prior_objective"] not in PRIOR_OBJECTIVES:
             raise bad("prior_objective", f"supported objectives are {list(PRIOR_OBJECTIVES)}")
+        if not is_int(params["n_steps"]) or params["n_steps"] < 1:
+            raise bad("n_steps", "it must be an integer >= 1 (1: TD(0) targets)")
 
     @staticmethod
     def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space, replay_buffer_class: Any) -> None:
@@ -597,7 +609,9 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         """
         Fit the models when due, then ``gradient_steps`` TD(0) updates of the value model
         (Algorithm 1 lines 15-16): the target is :math:`r + \\gamma (1 - d) V_{target}(s')`
-        with :math:`d` the ``terminated`` flag only, so time-limit truncations bootstrap.
+        with :math:`d` the ``terminated`` flag only, so time-limit truncations bootstrap. With n-step
+        returns (``n_steps > 1``) :math:`r` is the discounted sum and :math:`\\gamma` the buffer's
+        per-sample :math:`\\gamma^k`.
         """
         assert self.replay_buffer is not None
         if self._model_fit_due():
@@ -616,8 +630,10 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
                 obs, next_obs = flatten_goal_obs(data.observations), flatten_goal_obs(data.next_observations)
             else:
                 obs, next_obs = data.observations.float(), data.next_observations.float()
+            # NStepReplayBuffer's discounts are gamma**k, with k the real steps summed into the reward.
+            discounts = self.gamma if data.discounts is None else data.discounts.flatten()
             with th.no_grad():
-                target = data.rewards.flatten() + (1.0 - data.dones.flatten()) * self.gamma * value_target(next_obs)
+                target = data.rewards.flatten() + (1.0 - data.dones.flatten()) * discounts * value_target(next_obs)
             loss = F.mse_loss(value(obs), target)
             if not th.isfinite(loss):
                 self._skip_update("value")
