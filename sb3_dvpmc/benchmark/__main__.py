@@ -19,7 +19,9 @@ folder (each run is claimed by one process). Every ``--eval-freq`` env steps the
 ``<out>/runs/<algo>_seed<k>.csv.partial``, which loses its ``.partial`` suffix when the run is
 complete, so an interrupted benchmark resumes with the runs it has not finished. Training wall-clock
 excludes evaluation time. ``summary.csv``, ``summary.md`` (median [range] and IQM [95% bootstrap CI]
-over seeds) and ``learning_curve.png`` are rebuilt from all run files.
+over seeds) and ``learning_curve.png`` are rebuilt from all run files. ``--save-models`` keeps the
+agent of every evaluation and ``--save-datasets`` each run's transitions, for later studies
+(:mod:`sb3_dvpmc.benchmark.data_source`).
 """
 
 import argparse
@@ -74,6 +76,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--checkpoints", type=int, nargs="*", default=[], help="env steps at which to report the return (success rate)"
     )
     parser.add_argument("--save-models", action="store_true", help="save the agent (and VecNormalize) at every evaluation")
+    parser.add_argument(
+        "--save-datasets", action="store_true", help="save each run's transitions, runs/<algo>_seed<k>_dataset.npz"
+    )
     parser.add_argument("--include-partial", action="store_true", help="also summarise runs still in progress (.csv.partial)")
     parser.add_argument(
         "--stop-at-threshold",
@@ -117,7 +122,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         stop_at = args.threshold if args.stop_at_threshold else None
         configs = [
             RunConfig(algo, seed, args.env, args.budget, args.eval_freq, args.eval_episodes, out_dir,
-                      args.algo_kwargs.get(algo, {}), args.save_models, stop_at)  # fmt: skip
+                      args.algo_kwargs.get(algo, {}), args.save_models, stop_at, args.save_datasets)  # fmt: skip
             for seed in range(args.seeds)  # seed-major, so every algorithm has results early
             for algo in args.algos
             if (algo, seed) not in done

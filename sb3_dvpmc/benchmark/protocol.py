@@ -229,6 +229,7 @@ class RunConfig:
     :param algo_kwargs: The row's ``--algo-kwargs``.
     :param save_models: Save the agent (and its ``VecNormalize``) at every evaluation.
     :param stop_at: End the run at the first evaluation whose metric reaches this (``None``: the budget).
+    :param save_dataset: Save the agent's stored transitions at the end (:func:`save_dataset`).
     """
 
     algo: str
@@ -241,6 +242,7 @@ class RunConfig:
     algo_kwargs: dict[str, Any] = field(default_factory=dict)
     save_models: bool = False
     stop_at: float | None = None
+    save_dataset: bool = False
 
 
 class PeriodicEval(BaseCallback):
@@ -310,6 +312,8 @@ def run_one(cfg: RunConfig) -> str:
     from stable_baselines3.common.vec_env import VecNormalize
 
     model, callbacks = make_algo(cfg.algo, cfg.env_id, cfg.seed, cfg.algo_kwargs)
+    if cfg.save_dataset:
+        check_dataset_fits(model, cfg.budget)
     eval_env = make_vec_env(cfg.env_id, n_envs=cfg.eval_episodes, seed=10_000 + cfg.seed)
     if model.get_vec_normalize_env() is not None:  # true returns, with the training env's observation statistics
         eval_env = VecNormalize(eval_env, training=False, norm_reward=False)
@@ -317,5 +321,48 @@ def run_one(cfg: RunConfig) -> str:
         if os.path.exists(path + ".partial"):
             os.remove(path + ".partial")
     model.learn(cfg.budget, callback=[*callbacks, PeriodicEval(cfg, eval_env)])
+    if cfg.save_dataset:
+        save_dataset(model, dataset_path(cfg.out_dir, cfg.algo, cfg.seed))
     runs.finish(paths, claim_path, timing(model, cfg.algo, cfg.env_id))
     return paths[0]
+
+
+def dataset_path(out_dir: str, row: str, seed: int) -> str:
+    """Where :func:`run_one` saves a run's transitions (``runs/<row>_seed<k>_dataset.npz``, not in git)."""
+    return runs.run_path(out_dir, row, seed, "_dataset.npz")
+
+
+def check_dataset_fits(model: Any, budget: int) -> None:
+    """
+    Refuse, before training, a dataset that :func:`save_dataset` could not save in collection order.
+
+    :param model: The model about to train.
+    :param budget: Env steps it will train.
+    :raises ValueError: For goal-based Dict buffers, and for buffers too small for ``budget`` (they wrap).
+    """
+    buffer = getattr(model, "replay_buffer", None)
+    if buffer is None:
+        raise ValueError(f"{type(model).__name__} stores no transitions (no replay_buffer) to save as a dataset.")
+    if isinstance(buffer.observations, dict):
+        raise ValueError("Saving a dataset supports Box observations only, not a goal-based Dict buffer.")
+    capacity = buffer.buffer_size * buffer.n_envs
+    if capacity < budget:
+        raise ValueError(
+            f"The replay buffer holds {capacity} transitions, fewer than the budget of {budget}: it would wrap and "
+            "lose the first ones; raise buffer_size (dataset_size for MPCMFRL) to save the whole dataset."
+        )
+
+
+def save_dataset(model: Any, path: str) -> None:
+    """
+    Save the transitions in ``model.replay_buffer`` (DVPMC's and SAC's replay buffer, MPCMFRL's
+    dataset D) in collection order, as raw env observations and rewards and actions scaled to
+    [-1, 1] (:func:`~sb3_dvpmc.common.buffer_utils.buffer_transitions`, which also says the order):
+    the first ``k`` rows are what the agent had collected after ``k`` env steps.
+
+    :param model: A trained model with a ``replay_buffer``.
+    :param path: The ``.npz`` file to write.
+    """
+    from sb3_dvpmc.common.buffer_utils import buffer_transitions
+
+    np.savez_compressed(path, **buffer_transitions(model.replay_buffer))  # type: ignore[arg-type]
