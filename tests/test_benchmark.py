@@ -273,6 +273,16 @@ def test_tiny_benchmark_writes_csv_table_and_plot(tmp_path):
     assert json.loads((out / "command.json").read_text())["args"]["algos"] == ["dvpmc", "dvpmc-h3", "td3"]
 
 
+def test_evaluation_envs_get_the_rows_env_kwargs(tmp_path):
+    # Ant-v5 without contact forces observes 27 numbers instead of 105: evaluating on the default env would fail.
+    kwargs = {"td3": {"env_kwargs": {"include_cfrc_ext_in_observation": False}, "learning_starts": 10}}
+    argv = ["--env", "Ant-v5", "--algos", "td3", "--seeds", "1", "--budget", "20", "--eval-freq", "20"]
+    main([*argv, "--eval-episodes", "1", "--workers", "1", "--out", str(tmp_path), "--algo-kwargs", json.dumps(kwargs)])
+    with open(tmp_path / "runs" / "td3_seed0.csv") as f:
+        assert [int(r["timesteps"]) for r in csv.DictReader(f)] == [20]
+    assert protocol.env_kwargs("td3", "Ant-v5", kwargs["td3"]) == {"include_cfrc_ext_in_observation": False}
+
+
 def test_a_run_can_stop_at_its_first_evaluation_at_the_threshold(tmp_path):
     argv = ["--env", "Pendulum-v1", "--algos", "td3", "--seeds", "1", "--budget", "300", "--eval-freq", "100"]
     main([*argv, "--eval-episodes", "1", "--threshold=-1e9", "--stop-at-threshold", "--workers", "1", "--out", str(tmp_path)])

@@ -43,7 +43,7 @@ import torch as th
 from torch import nn
 
 from sb3_dvpmc.benchmark import runs
-from sb3_dvpmc.benchmark.protocol import dataset_path, evaluate
+from sb3_dvpmc.benchmark.protocol import dataset_path, env_kwargs, evaluate
 from sb3_dvpmc.common.model_fitting import fit_transition_models
 from sb3_dvpmc.common.models import DynamicsModel, PredictiveModel, RewardModel
 
@@ -160,7 +160,14 @@ def evaluate_with_models(
     stem = agent_stem(out_dir, row, seed, step)
     agent = MPCMFRL.load(stem + ".zip", device="cpu")
     refit(agent.policy.dynamics, agent.policy.reward_model, data, gradient_steps, seed)
-    eval_env: Any = make_vec_env(env_id, n_envs=episodes, seed=10_000 + seed)  # the benchmark's evaluation envs
+    # The benchmark's evaluation envs: its seeds, the row's env_kwargs.
+    make_kwargs = env_kwargs(row, env_id, {})
+    eval_env: Any = make_vec_env(env_id, n_envs=episodes, seed=10_000 + seed, env_kwargs=make_kwargs)
+    if eval_env.observation_space != agent.observation_space:
+        raise ValueError(
+            f"The agent {stem}.zip observes {agent.observation_space}, the evaluation env {eval_env.observation_space}: "
+            f"give {env_id}'s env_kwargs in {row!r}'s hyperparams entry, where the study reads them."
+        )
     if os.path.exists(stem + "_vecnormalize.pkl"):
         eval_env = VecNormalize.load(stem + "_vecnormalize.pkl", eval_env)
         eval_env.training, eval_env.norm_reward = False, False  # true returns, the statistics frozen

@@ -95,6 +95,17 @@ def hyperparams(row: str, env_id: str, overrides: dict[str, Any]) -> tuple[str, 
     return ALGOS[name], settings, config
 
 
+def env_kwargs(row: str, env_id: str, overrides: dict[str, Any]) -> dict[str, Any]:
+    """The ``env_kwargs`` of a row's entry (as the Zoo reads them, e.g. Ant-v5's observation set),
+    so that evaluation and timing envs are the env the row trains on.
+
+    :param row: The row name.
+    :param env_id: Gymnasium id.
+    :param overrides: The row's ``--algo-kwargs``.
+    """
+    return dict(hyperparams(row, env_id, overrides)[1].get("env_kwargs") or {})
+
+
 def make_algo(row: str, env_id: str, seed: int, overrides: dict[str, Any]) -> tuple[Any, list[BaseCallback]]:
     """Build a row's algorithm on its training envs from :func:`hyperparams`, as the Zoo builds it.
 
@@ -152,7 +163,14 @@ def acting(model: Any, settings: dict[str, Any]) -> Iterator[None]:
             model.set_acting(**previous)
 
 
-def timing(model: Any, row: str, env_id: str, matmul_batches: Sequence[int] = (8,), n_calls: int = 50) -> dict[str, float]:
+def timing(
+    model: Any,
+    row: str,
+    env_id: str,
+    matmul_batches: Sequence[int] = (8,),
+    n_calls: int = 50,
+    make_kwargs: dict[str, Any] | None = None,
+) -> dict[str, float]:
     """Mean ms per ``predict(deterministic=True)`` call on 1 and 8 real observations and, for planners,
     the share of one call that its matrix products alone take (:func:`~sb3_dvpmc.common.profiling.planning_throughput`).
 
@@ -161,6 +179,7 @@ def timing(model: Any, row: str, env_id: str, matmul_batches: Sequence[int] = (8
     :param env_id: Gymnasium id of the observations.
     :param matmul_batches: The batch sizes whose matmul share is measured.
     :param n_calls: Timed calls per batch size (after one untimed call).
+    :param make_kwargs: The env's ``env_kwargs`` (:func:`env_kwargs`).
     :return: ``act_ms_batch<n>`` and, for planners, ``matmul_fraction_batch<n>``.
     """
     from stable_baselines3.common.env_util import make_vec_env
@@ -169,7 +188,7 @@ def timing(model: Any, row: str, env_id: str, matmul_batches: Sequence[int] = (8
 
     result = {}
     for n in (1, 8):
-        env = make_vec_env(env_id, n_envs=n, seed=12345)
+        env = make_vec_env(env_id, n_envs=n, seed=12345, env_kwargs=make_kwargs)
         predict = partial(model.predict, env.reset(), deterministic=True)
         env.close()
         predict()
@@ -206,7 +225,7 @@ def measure_latency(
     for row in rows:
         model, _ = make_algo(row, env_id, 0, algo_kwargs.get(row, {}))
         model.learn(warmup_steps)
-        t = timing(model, row, env_id, matmul_batches=(1, 8))
+        t = timing(model, row, env_id, matmul_batches=(1, 8), make_kwargs=env_kwargs(row, env_id, algo_kwargs.get(row, {})))
         keys = ("act_ms_batch1", "act_ms_batch8", "matmul_fraction_batch1", "matmul_fraction_batch8")
         cells = [f"{t[key]:.2f}" if key in t else "-" for key in keys]
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
@@ -314,7 +333,8 @@ def run_one(cfg: RunConfig) -> str:
     model, callbacks = make_algo(cfg.algo, cfg.env_id, cfg.seed, cfg.algo_kwargs)
     if cfg.save_dataset:
         check_dataset_fits(model, cfg.budget)
-    eval_env = make_vec_env(cfg.env_id, n_envs=cfg.eval_episodes, seed=10_000 + cfg.seed)
+    make_kwargs = env_kwargs(cfg.algo, cfg.env_id, cfg.algo_kwargs)
+    eval_env = make_vec_env(cfg.env_id, n_envs=cfg.eval_episodes, seed=10_000 + cfg.seed, env_kwargs=make_kwargs)
     if model.get_vec_normalize_env() is not None:  # true returns, with the training env's observation statistics
         eval_env = VecNormalize(eval_env, training=False, norm_reward=False)
     for path in paths:  # an interrupted run restarts from scratch
@@ -323,7 +343,7 @@ def run_one(cfg: RunConfig) -> str:
     model.learn(cfg.budget, callback=[*callbacks, PeriodicEval(cfg, eval_env)])
     if cfg.save_dataset:
         save_dataset(model, dataset_path(cfg.out_dir, cfg.algo, cfg.seed))
-    runs.finish(paths, claim_path, timing(model, cfg.algo, cfg.env_id))
+    runs.finish(paths, claim_path, timing(model, cfg.algo, cfg.env_id, make_kwargs=make_kwargs))
     return paths[0]
 
 
