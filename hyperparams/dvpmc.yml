@@ -42,3 +42,11 @@ FetchPush-v4:
   gamma: 0.95
   replay_buffer_class: HerReplayBuffer
   replay_buffer_kwargs: "dict(goal_selection_strategy='future', n_sampled_goal=4)"
+
+# Ant without its contact forces, as the MPCMFRL entry; the MPC-Random and MPC-CEM rows set objective and planner.
+# docs/benchmarks.md, "Ant-v5, 300k steps"
+Ant-v5:
+  policy: 'MlpPolicy'
+  n_timesteps: !!float 3e5
+  env_kwargs:
+    include_cfrc_ext_in_observation: false

@@ -33,3 +33,11 @@ HalfCheetah-v5:
   <<: *trpo-mujoco
   n_timesteps: !!float 5e5
   target_kl: 0.04
+
+# TRPO base on Ant without its 78 contact-force entries (27 observations, near the paper's 30-dim Ant; MBPO cuts them too).
+# docs/benchmarks.md, "Ant-v5, 300k steps"
+Ant-v5:
+  <<: *trpo-mujoco
+  n_timesteps: !!float 3e5
+  env_kwargs:
+    include_cfrc_ext_in_observation: false
