@@ -21,7 +21,7 @@ Reacher-v5: &trpo-mujoco
   horizon: 5
 
 # TRPO base with the Zoo's Swimmer discount.
-# docs/benchmarks.md, "Swimmer-v5, 300k steps, 1 seed"
+# docs/benchmarks.md, "Swimmer-v5, 300k steps, 3 seeds"
 Swimmer-v5:
   <<: *trpo-mujoco
   n_timesteps: !!float 3e5
