@@ -11,7 +11,7 @@ default: &ppo-mujoco
   base_algo: 'ppo'
 
 # RL Zoo's PPO settings for Swimmer (on 1 env).
-# docs/benchmarks.md, "MPCMFRL on MuJoCo: Reacher-v5, Swimmer-v5, HalfCheetah-v5"
+# docs/benchmarks.md, "MPCMFRL on MuJoCo: Reacher-v5, Swimmer-v5, HalfCheetah-v5, Ant-v5"
 Swimmer-v5:
   <<: *ppo-mujoco
   n_timesteps: !!float 3e5
