@@ -86,7 +86,8 @@ def test_tiny_study_end_to_end(tmp_path):
     argv = ["--env", "Pendulum-v1", "--algos", "mpcmfrl", "dvpmc-mpc-random", "--seeds", "2", "--budget", "128"]
     argv += ["--eval-freq", "64", "--eval-episodes", "1", "--workers", "1", "--out", str(out), "--ratio-to", "mf_d"]
     argv += ["--save-models", "--save-datasets"]
-    argv += ["--algo-kwargs", json.dumps({"mpcmfrl": {**tiny_mpcmfrl, "model_gradient_steps": 5}, "dvpmc-mpc-random": tiny_mpc})]
+    kwargs = {"mpcmfrl": {**tiny_mpcmfrl, "model_gradient_steps": 5}, "dvpmc-mpc-random": tiny_mpc}
+    argv += ["--algo-kwargs", json.dumps(kwargs)]
     benchmark_main(argv)
     saved = data_source.load_dataset(protocol.dataset_path(str(out), "dvpmc-mpc-random", 0))
     assert len(saved["obs"]) == 128 and set(saved) == {"obs", "actions", "next_obs", "rewards", "terminated"}
