@@ -26,7 +26,7 @@ fitted with ``--gradient-steps`` Adam steps on the first ``k`` transitions a sch
   units of that dimension's variance of state differences on the test set, averaged (1: no better
   than predicting the mean difference).
 * **Return** (Fig. 3b): the saved MPC-MFRL agent of the same seed at step ``k``, its models
-  replaced by the freshly fitted ones of each scheme, on ``--eval-episodes`` deterministic
+  replaced by the same freshly fitted ones of each scheme, on ``--eval-episodes`` deterministic
   episodes (the evaluation envs and ``VecNormalize`` statistics of the benchmark).
 
 Writes ``data_source.csv``, ``data_source.md`` (medians over seeds) and ``data_source.png``.
@@ -146,11 +146,19 @@ def agent_stem(out_dir: str, row: str, seed: int, step: int) -> str:
 
 
 def evaluate_with_models(
-    out_dir: str, env_id: str, row: str, seed: int, step: int, data: dict[str, np.ndarray], gradient_steps: int, episodes: int
+    out_dir: str,
+    env_id: str,
+    row: str,
+    seed: int,
+    step: int,
+    dynamics: DynamicsModel,
+    reward_model: RewardModel,
+    episodes: int,
 ) -> float:
-    """The mean return of the saved MPC-MFRL agent of ``row`` at ``step`` after :func:`refit` of its models on ``data``.
+    """The mean return of the saved MPC-MFRL agent of ``row`` at ``step`` acting with ``dynamics`` and
+    ``reward_model`` (fitted by :func:`refit`) in place of its own models.
 
-    :raises ValueError: If the agent was not saved (``--save-models``).
+    :raises ValueError: If the agent was not saved (``--save-models``) or its models have other layers.
     """
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
@@ -159,7 +167,11 @@ def evaluate_with_models(
 
     stem = agent_stem(out_dir, row, seed, step)
     agent = MPCMFRL.load(stem + ".zip", device="cpu")
-    refit(agent.policy.dynamics, agent.policy.reward_model, data, gradient_steps, seed)
+    try:
+        agent.policy.dynamics.load_state_dict(dynamics.state_dict())
+        agent.policy.reward_model.load_state_dict(reward_model.state_dict())
+    except RuntimeError as error:
+        raise ValueError(f"The agent {stem}.zip has other model layers than the study's net_arch: {error}") from error
     # The benchmark's evaluation envs: its seeds, the row's env_kwargs.
     make_kwargs = env_kwargs(row, env_id, {})
     eval_env: Any = make_vec_env(env_id, n_envs=episodes, seed=10_000 + seed, env_kwargs=make_kwargs)
@@ -238,7 +250,7 @@ def study(
                 for half_name, half in halves.items():
                     result[f"test_error_on_{half_name}"] = model_error(dynamics, half)
                 result["mean_return"] = (
-                    evaluate_with_models(out_dir, env_id, policy_row, s, step, train, gradient_steps, eval_episodes)
+                    evaluate_with_models(out_dir, env_id, policy_row, s, step, dynamics, reward_model, eval_episodes)
                     if returns
                     else float("nan")
                 )
