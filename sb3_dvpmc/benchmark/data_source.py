@@ -42,8 +42,7 @@ import numpy as np
 import torch as th
 from torch import nn
 
-from sb3_dvpmc.benchmark import runs
-from sb3_dvpmc.benchmark.protocol import dataset_path, env_kwargs, evaluate
+from sb3_dvpmc.benchmark.protocol import check_saved_agent, dataset_path, evaluate, load_saved_agent
 from sb3_dvpmc.common.model_fitting import fit_transition_models
 from sb3_dvpmc.common.models import DynamicsModel, PredictiveModel, RewardModel
 
@@ -132,19 +131,6 @@ def fresh_models(obs_dim: int, action_dim: int, net_arch: list[int]) -> tuple[Pr
     return PredictiveModel(obs_dim, action_dim, net_arch), RewardModel(obs_dim, action_dim, net_arch)
 
 
-def agent_stem(out_dir: str, row: str, seed: int, step: int) -> str:
-    """The saved agent of ``row`` at ``step`` (the benchmark's ``--save-models``), without ``.zip``.
-
-    :raises ValueError: If it was not saved.
-    """
-    stem = runs.run_path(out_dir, row, seed, f"_{step}")
-    if not os.path.exists(stem + ".zip"):
-        raise ValueError(
-            f"No saved agent {stem}.zip: run the benchmark for {row!r} with --save-models and an --eval-freq dividing {step}."
-        )
-    return stem
-
-
 def evaluate_with_models(
     out_dir: str,
     env_id: str,
@@ -160,29 +146,13 @@ def evaluate_with_models(
 
     :raises ValueError: If the agent was not saved (``--save-models``) or its models have other layers.
     """
-    from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import VecNormalize
-
-    from sb3_dvpmc import MPCMFRL
-
-    stem = agent_stem(out_dir, row, seed, step)
-    agent = MPCMFRL.load(stem + ".zip", device="cpu")
+    agent, eval_env = load_saved_agent(out_dir, env_id, row, seed, step, episodes)
     try:
         agent.policy.dynamics.load_state_dict(dynamics.state_dict())
         agent.policy.reward_model.load_state_dict(reward_model.state_dict())
     except RuntimeError as error:
-        raise ValueError(f"The agent {stem}.zip has other model layers than the study's net_arch: {error}") from error
-    # The benchmark's evaluation envs: its seeds, the row's env_kwargs.
-    make_kwargs = env_kwargs(row, env_id, {})
-    eval_env: Any = make_vec_env(env_id, n_envs=episodes, seed=10_000 + seed, env_kwargs=make_kwargs)
-    if eval_env.observation_space != agent.observation_space:
-        raise ValueError(
-            f"The agent {stem}.zip observes {agent.observation_space}, the evaluation env {eval_env.observation_space}: "
-            f"give {env_id}'s env_kwargs in {row!r}'s hyperparams entry, where the study reads them."
-        )
-    if os.path.exists(stem + "_vecnormalize.pkl"):
-        eval_env = VecNormalize.load(stem + "_vecnormalize.pkl", eval_env)
-        eval_env.training, eval_env.norm_reward = False, False  # true returns, the statistics frozen
+        eval_env.close()
+        raise ValueError(f"The agent of {row!r} has other model layers than the study's net_arch: {error}") from error
     returns, _ = evaluate(agent, eval_env, episodes)
     eval_env.close()
     return float(np.mean(returns))
@@ -229,7 +199,7 @@ def study(
     if returns:
         for s in range(seeds):
             for step in checkpoints:
-                agent_stem(out_dir, policy_row, s, step)
+                check_saved_agent(out_dir, policy_row, s, step)
     results: list[dict[str, Any]] = []
     for s in range(seeds):
         others = [o for o in range(seeds) if o != s]

@@ -153,14 +153,16 @@ def acting(model: Any, settings: dict[str, Any]) -> Iterator[None]:
     :param model: A trained model.
     :param settings: Acting settings; empty: no change.
     """
-    previous = {key: model.acting_settings()[key] for key in settings}
-    if settings:
-        model.set_acting(**settings)
+    if not settings:  # SAC and TD3 rows have no acting settings
+        yield
+        return
+    current = model.acting_settings()
+    previous = {key: current[key] for key in settings if key in current}  # set_acting names unknown ones
+    model.set_acting(**settings)
     try:
         yield
     finally:
-        if settings:
-            model.set_acting(**previous)
+        model.set_acting(**previous)
 
 
 def timing(
@@ -284,7 +286,7 @@ class PeriodicEval(BaseCallback):
             return True
         self.next_eval += cfg.eval_freq
         if cfg.save_models:  # checkpoints let other acting settings be evaluated on the same agents later
-            stem = os.path.join(cfg.out_dir, "runs", f"{cfg.algo}_seed{cfg.seed}_{self.num_timesteps}")
+            stem = agent_stem(cfg.out_dir, cfg.algo, cfg.seed, self.num_timesteps)
             self.model.save(stem + ".zip")
             vec_normalize = self.model.get_vec_normalize_env()
             if vec_normalize is not None:
@@ -345,6 +347,58 @@ def run_one(cfg: RunConfig) -> str:
         save_dataset(model, dataset_path(cfg.out_dir, cfg.algo, cfg.seed))
     runs.finish(paths, claim_path, timing(model, cfg.algo, cfg.env_id, make_kwargs=make_kwargs))
     return paths[0]
+
+
+def agent_stem(out_dir: str, row: str, seed: int, step: int) -> str:
+    """Where :class:`PeriodicEval` saves the agent of a run at ``step`` (``--save-models``), without
+    ``.zip``; its ``VecNormalize`` statistics go to ``<stem>_vecnormalize.pkl``."""
+    return runs.run_path(out_dir, row, seed, f"_{step}")
+
+
+def check_saved_agent(out_dir: str, row: str, seed: int, step: int) -> str:
+    """The :func:`agent_stem` of a saved agent.
+
+    :raises ValueError: If it was not saved, naming the benchmark options that save it.
+    """
+    stem = agent_stem(out_dir, row, seed, step)
+    if not os.path.exists(stem + ".zip"):
+        raise ValueError(
+            f"No saved agent {stem}.zip: run the benchmark for {row!r} with --save-models and an --eval-freq dividing {step}."
+        )
+    return stem
+
+
+def load_saved_agent(out_dir: str, env_id: str, row: str, seed: int, step: int, episodes: int) -> tuple[Any, Any]:
+    """The agent of ``row`` saved at ``step`` and the benchmark's evaluation env for it: ``episodes``
+    envs seeded ``10000 + seed`` with the row's ``env_kwargs``, in the run's ``VecNormalize``
+    statistics (frozen) where it trained on one.
+
+    :param out_dir: The benchmark folder.
+    :param env_id: Gymnasium id.
+    :param row: The row that trained the agent (its algorithm loads it).
+    :param seed: The run's seed.
+    :param step: The env step it was saved at.
+    :param episodes: Evaluation envs, one per episode.
+    :raises ValueError: If the agent was not saved, or observes another space than the env.
+    """
+    import rl_zoo3.utils
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    stem = check_saved_agent(out_dir, row, seed, step)
+    zoo.register()
+    agent = rl_zoo3.utils.ALGOS[ALGOS[base_algo(row)]].load(stem + ".zip", device="cpu")
+    eval_env: Any = make_vec_env(env_id, n_envs=episodes, seed=10_000 + seed, env_kwargs=env_kwargs(row, env_id, {}))
+    if eval_env.observation_space != agent.observation_space:
+        eval_env.close()
+        raise ValueError(
+            f"The agent {stem}.zip observes {agent.observation_space}, the evaluation env {eval_env.observation_space}: "
+            f"give {env_id}'s env_kwargs in {row!r}'s hyperparams entry, where they are read from."
+        )
+    if os.path.exists(stem + "_vecnormalize.pkl"):
+        eval_env = VecNormalize.load(stem + "_vecnormalize.pkl", eval_env)
+        eval_env.training, eval_env.norm_reward = False, False  # true returns, the statistics frozen
+    return agent, eval_env
 
 
 def dataset_path(out_dir: str, row: str, seed: int) -> str:
