@@ -295,6 +295,50 @@ def test_planner_samplers_stay_within_asymmetric_bounds_and_are_deterministic(sa
     np.testing.assert_array_equal(model.predict(obs[1], deterministic=True)[0], single)
 
 
+@pytest.mark.parametrize("sampler", PLANNER_SAMPLERS)
+def test_policy_proposals_let_the_planner_refine_the_policys_lookahead(sampler):
+    """A planner that barely moves from the centre of the bounds (one narrow iteration) reaches a far
+    optimum only through the policy's trajectories, and the policy here acts at that optimum."""
+    target = np.array([0.8, -0.8], np.float32)
+    narrow = {
+        "cem": {"n_iterations": 1, "init_std": 0.05, "smoothing": 0.0},
+        "mppi": {"n_iterations": 1, "noise_std": 0.05, "temperature": 0.01},
+        "icem": {"n_iterations": 1, "init_std": 0.05, "smoothing": 0.0},
+    }[sampler]
+    model = MPCMFRL(
+        "MlpPolicy",
+        ToyEnv(),
+        seed=0,
+        sampler=sampler,
+        planner_kwargs=narrow,
+        terminal_value=False,
+        dynamics_fn=RecordingDynamics(),
+        reward_fn=lambda obs, action, next_obs: -((action - th.as_tensor(target)) ** 2).sum(-1),
+        **tiny_mpcmfrl_kwargs(horizon=2, n_samples=32, n_elites=4),
+    )
+    with th.no_grad():  # a base policy whose Gaussian sits at the optimum
+        model.base.policy.action_net.weight.zero_()
+        model.base.policy.action_net.bias.copy_(th.as_tensor(target))
+        model.base.policy.log_std.fill_(-4.0)
+    obs = np.zeros((2, 2), np.float32)
+    alone = model.predict(obs, deterministic=True)[0]
+    assert np.abs(alone - target).max() > 0.5  # the planner alone stays near the centre
+    model.set_acting(policy_proposals=16)
+    refined = model.predict(obs, deterministic=True)[0]
+    np.testing.assert_allclose(refined, np.tile(target, (2, 1)), atol=0.1)
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], refined)  # still deterministic
+
+
+def test_an_agent_saved_before_policy_proposals_existed_loads_with_none(trained_lq, tmp_path):
+    old = copy.copy(trained_lq)
+    old._acting = {k: v for k, v in trained_lq._acting.items() if k != "policy_proposals"}
+    old.save(tmp_path / "old.zip")
+    loaded = MPCMFRL.load(tmp_path / "old.zip")
+    assert loaded.acting_settings()["policy_proposals"] == 0
+    loaded.set_acting(sampler="cem", policy_proposals=3)
+    assert loaded.policy_proposals == 3
+
+
 def test_score_sequences_is_eq6_on_the_same_path_as_score():
     known = KnownModel()
     model = MPCMFRL(
@@ -784,6 +828,10 @@ def test_invalid_base_algo_is_rejected(base_algo, match):
         ({"sampler": "policy", "planner_kwargs": {"n_iterations": 2}}, r"planner_kwargs=.*sampler='policy' does not"),
         ({"sampler": "cem", "planner_kwargs": [("n_iterations", 2)]}, r"planner_kwargs=.*it must be a dict"),
         ({"selection": "max"}, r"selection='max'"),
+        ({"policy_proposals": 4}, r"policy_proposals=4: only the planner samplers .* not 'policy'"),
+        ({"sampler": "cem", "policy_proposals": -1}, r"policy_proposals=-1: it must be an integer >= 0"),
+        ({"sampler": "cem", "policy_proposals": 2.0}, r"policy_proposals=2\.0"),
+        ({"sampler": "cem", "n_samples": 8, "n_elites": 2, "policy_proposals": 8}, r"policy_proposals=8: cem takes at most 7"),
         ({"dataset_size": 0}, r"dataset_size=0"),
         ({"dataset_size": -10}, r"dataset_size=-10"),
         ({"dataset_size": 100.5}, r"dataset_size=100\.5"),

@@ -1,5 +1,6 @@
 """MPCMFRL: Model Predictive Control with Model-Free RL (policy-guided lookahead over TRPO or PPO)."""
 
+import dataclasses
 import inspect
 import io
 import pathlib
@@ -162,6 +163,9 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
         ``temperature``, ``noise_beta``, ...; see :mod:`sb3_dvpmc.common.planners`); its population
         is ``n_samples``, its horizon ``horizon`` and its elites ``n_elites``. Only planner samplers
         take it.
+    :param policy_proposals: With a planner sampler, K policy-sampled trajectories (Eq. 5) scored
+        in every planner iteration in place of K of its samples: the planner refines the policy's
+        lookahead (0: it starts from the centre of the bounds, as MPC-CEM).
     :param dynamics_model: ``"deterministic"`` (default) or ``"ensemble"`` (a probabilistic ensemble
         with PETS trajectory sampling, as in DVPMC; see ``docs/dvpmc.md``).
     :param ensemble_kwargs: Settings of ``dynamics_model="ensemble"``: ``n_members``, ``n_particles``,
@@ -207,6 +211,7 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
     terminal_value = ActingSetting()
     lookahead = ActingSetting()
     planner_kwargs = ActingSetting()
+    policy_proposals = ActingSetting()
 
     def __init__(
         self,
@@ -221,6 +226,7 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
         terminal_value: bool = True,
         lookahead: bool = True,
         planner_kwargs: dict[str, Any] | None = None,
+        policy_proposals: int = 0,
         dynamics_model: str = "deterministic",
         ensemble_kwargs: dict[str, Any] | None = None,
         learn_termination: bool = False,
@@ -254,6 +260,7 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
             terminal_value=terminal_value,
             lookahead=lookahead,
             planner_kwargs=dict(planner_kwargs) if isinstance(planner_kwargs, dict) else planner_kwargs,
+            policy_proposals=policy_proposals,
         )
         LookaheadSettings(**acting)  # fails here, before any env is built
         try:
@@ -389,6 +396,9 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
         base_policy = self.base.policy
         if not isinstance(base_policy, ActorCriticPolicy):
             raise ValueError(f"MPCMFRL needs an ActorCriticPolicy base policy, got {type(base_policy).__name__}")
+        # An agent saved before an acting setting existed loads with its default.
+        defaults = {f.name: f.default for f in dataclasses.fields(LookaheadSettings)}
+        self._acting = {**defaults, **self._acting}
         self.policy = MPCMFRLPolicy(
             self.observation_space,
             self.action_space,  # type: ignore[arg-type]

@@ -49,6 +49,10 @@ class LookaheadSettings:
     :param lookahead: Act by lookahead; ``False`` acts with the plain base policy.
     :param planner_kwargs: Further settings of the planner of a planner sampler (only they take them);
         its population is ``n_samples``, its horizon ``horizon`` and its elites ``n_elites``.
+    :param policy_proposals: With a planner sampler, the number K of policy-sampled trajectories
+        (Eq. 5) the planner scores in every iteration in place of K of its own samples, so that it
+        refines the policy's lookahead instead of starting from the centre of the bounds (0: none;
+        at most the planner's ``max_proposals()``, ``n_samples - 1``).
     """
 
     horizon: int = 5
@@ -59,6 +63,7 @@ class LookaheadSettings:
     terminal_value: bool = True
     lookahead: bool = True
     planner_kwargs: dict[str, Any] | None = None
+    policy_proposals: int = 0
 
     def __post_init__(self) -> None:
         def bad(name: str, requirement: str) -> ValueError:
@@ -82,7 +87,15 @@ class LookaheadSettings:
                 "planner_kwargs",
                 f"only the planner samplers {list(PLANNER_SAMPLERS)} take planner settings, sampler={self.sampler!r} does not",
             )
-        self.planner()  # a planner sampler's settings are validated now, not at the first action
+        planner = self.planner()  # a planner sampler's settings are validated now, not at the first action
+        if not _is_int(self.policy_proposals) or self.policy_proposals < 0:
+            raise bad("policy_proposals", "it must be an integer >= 0")
+        if self.policy_proposals and planner is None:
+            requirement = f"only the planner samplers {list(PLANNER_SAMPLERS)} take proposals, not {self.sampler!r}"
+            raise bad("policy_proposals", requirement)
+        if planner is not None and self.policy_proposals > planner.max_proposals():
+            requirement = f"{self.sampler} takes at most {planner.max_proposals()} with n_samples={self.n_samples}"
+            raise bad("policy_proposals", requirement)
 
     def planner(self) -> PlannerSettings | None:
         """The settings of the planner of a planner sampler (``None`` for the others)."""
@@ -304,8 +317,18 @@ class MPCMFRLPolicy(BasePolicy):
         raw_obs = self.frame.to_model_obs(policy_obs)
         planner = self.settings.planner()
         if planner is not None:
-            score_fn = self.make_rollout(generator).score
-            action, _ = make_planner(planner, self.action_dim).plan(raw_obs, score_fn, generator=generator)
+            rollout = self.make_rollout(generator)
+            proposals = None
+            if self.settings.policy_proposals:
+                proposals = rollout(
+                    raw_obs,
+                    policy=lambda step, state: self._sample_actions(state, generator),
+                    n_sequences=self.settings.policy_proposals,
+                    horizon=self.settings.horizon,
+                    score=False,
+                ).actions
+            planned = make_planner(planner, self.action_dim)
+            action, _ = planned.plan(raw_obs, rollout.score, generator=generator, proposals=proposals)
             return self.frame.unscale_action(action)
         first_actions, scores = self.score(raw_obs, generator)
         n_elites = self.settings.n_elites if self.settings.selection == "soft_greedy" else 1
