@@ -35,7 +35,7 @@ def independent_return(out, step: int, settings: dict) -> float:
 
 
 def lines(out) -> list[dict]:
-    with open(out / "acting.csv") as f:
+    with open(out / "acting_mpcmfrl.csv") as f:
         return list(csv.DictReader(f))
 
 
@@ -49,7 +49,7 @@ def test_every_variant_is_evaluated_on_the_start_states_of_a_fresh_env(bench):
         assert results[("saved", step)] == pytest.approx(independent_return(bench, step, {}))
         assert results[("h1", step)] == pytest.approx(independent_return(bench, step, {"horizon": 1}))
         assert results[("mf_d", step)] == pytest.approx(independent_return(bench, step, {"lookahead": False}))
-    table = (bench / "acting.md").read_text()
+    table = (bench / "acting_mpcmfrl.md").read_text()
     difference = results[("mf_d", 128)] - results[("saved", 128)]
     assert f"| mf_d | `{json.dumps({'lookahead': False})}` | 1 |" in table
     assert f"{difference:+.1f}" in table.split("| mf_d |")[1].splitlines()[0]
@@ -65,7 +65,7 @@ def test_a_rerun_keeps_finished_evaluations_and_redoes_changed_settings(bench, t
     acting.study(str(bench), "Pendulum-v1", "mpcmfrl", 1, [128], {"h1": {"horizon": 3}}, eval_episodes=2)
     redone = lines(bench)[before:]
     assert [(r["variant"], r["settings"]) for r in redone] == [("h1", json.dumps({"horizon": 3}))]
-    assert "| h1 | `{\"horizon\": 3}` |" in (bench / "acting.md").read_text()
+    assert "| h1 | `{\"horizon\": 3}` |" in (bench / "acting_mpcmfrl.md").read_text()
 
 
 def test_bad_variants_are_refused_before_any_evaluation(bench, tmp_path):

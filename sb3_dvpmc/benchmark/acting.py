@@ -19,8 +19,8 @@ Every variant and the agent's own settings (the reference, ``saved``) are evalua
 ``--eval-episodes`` deterministic episodes: the benchmark's evaluation envs, seeded afresh with
 ``10000 + seed`` for every evaluation, so a variant and ``saved`` differ in the setting only (the
 benchmark's own evaluations continue one env stream and so start from other states). Writes
-``acting.csv``, one line per (variant, seed, checkpoint), appended as each evaluation ends, so an
-interrupted study resumes where it stopped; and ``acting.md``, per variant and checkpoint the median
+``acting_<row>.csv``, one line per (variant, seed, checkpoint), appended as each evaluation ends,
+so an interrupted study resumes where it stopped; and ``acting_<row>.md``, per variant and checkpoint the median
 [range] over seeds of the return and of its per-seed difference to ``saved``.
 """
 
@@ -41,6 +41,11 @@ from sb3_dvpmc.benchmark.stats import median_range
 #: The label of the agent's own settings, evaluated with every variant.
 REFERENCE = "saved"
 FIELDS = ["variant", "settings", "seed", "timesteps", "mean_return", "std_return", "eval_wall_s"]
+
+
+def study_path(out_dir: str, row: str, suffix: str) -> str:
+    """``<out_dir>/acting_<row><suffix>``: one study per row, so several rows of a folder can be studied."""
+    return os.path.join(out_dir, f"acting_{row}{suffix}")
 
 
 def parse_variants(text: str) -> dict[str, dict[str, Any]]:
@@ -82,7 +87,7 @@ def check_variants(agent: Any, variants: dict[str, dict[str, Any]]) -> None:
 
 
 def read_results(path: str) -> list[dict[str, Any]]:
-    """The lines of an ``acting.csv`` (none if it does not exist)."""
+    """The lines of an ``acting_<row>.csv`` (none if it does not exist)."""
     if not os.path.exists(path):
         return []
     with open(path) as f:
@@ -102,7 +107,7 @@ def study(
     eval_episodes: int = 10,
 ) -> list[dict[str, Any]]:
     """Evaluate the saved agents of ``row`` under each variant and under their own settings (see the
-    module docstring); results already in ``acting.csv`` for the same settings are kept, not redone.
+    module docstring); results already in ``acting_<row>.csv`` for the same settings are kept, not redone.
 
     :param out_dir: The benchmark folder with the saved agents.
     :param env_id: Gymnasium id.
@@ -111,7 +116,7 @@ def study(
     :param checkpoints: Env steps of the saved agents to evaluate.
     :param variants: ``{label: acting settings}``.
     :param eval_episodes: Deterministic episodes per evaluation.
-    :return: All lines of ``acting.csv``.
+    :return: All lines of ``acting_<row>.csv``.
     :raises ValueError: For a missing agent or a variant the agent refuses, before any evaluation.
     """
     if seeds < 1 or not checkpoints or min(checkpoints) < 1 or eval_episodes < 1:
@@ -124,7 +129,7 @@ def study(
     agent, env = load_saved_agent(out_dir, env_id, row, 0, checkpoints[0], 1)
     env.close()
     check_variants(agent, variants)
-    path = os.path.join(out_dir, "acting.csv")
+    path = study_path(out_dir, row, ".csv")
     results = read_results(path)
     every = {REFERENCE: {}, **variants}
     done = {(r["variant"], r["settings"], r["seed"], r["timesteps"]) for r in results}
@@ -158,7 +163,7 @@ def study(
 
 
 def append(path: str, result: dict[str, Any]) -> None:
-    """Append one line to ``acting.csv``, with the header if the file is new."""
+    """Append one line to ``acting_<row>.csv``, with the header if the file is new."""
     new = not os.path.exists(path)
     with open(path, "a", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=FIELDS)
@@ -170,7 +175,7 @@ def append(path: str, result: dict[str, Any]) -> None:
 def write_table(
     out_dir: str, row: str, results: list[dict[str, Any]], labels: Sequence[str], checkpoints: Sequence[int]
 ) -> str:
-    """Write ``acting.md``: for each variant (the latest settings of each label) and checkpoint, the
+    """Write ``acting_<row>.md``: for each variant (the latest settings of each label) and checkpoint, the
     median [range] over seeds of the return and of the per-seed difference to the reference.
 
     :return: The markdown table.
@@ -185,7 +190,7 @@ def write_table(
     for step in checkpoints:
         header += f" return at {step:,}, median [range] | minus {REFERENCE}, median [range] |"
     lines = [
-        f"Acting study of the saved `{row}` agents (`acting.csv`).",
+        f"Acting study of the saved `{row}` agents (`acting_{row}.csv`).",
         "",
         header,
         "|---" * (3 + 2 * len(checkpoints)) + "|",
@@ -199,7 +204,7 @@ def write_table(
             line += f" {median_range(own, '{:.1f}')} | {median_range(diff, '{:+.1f}')} |"
         lines.append(line)
     table = "\n".join(lines) + "\n"
-    with open(os.path.join(out_dir, "acting.md"), "w") as f:
+    with open(study_path(out_dir, row, ".md"), "w") as f:
         f.write(table)
     return table
 
@@ -227,7 +232,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         study(args.out, args.env, args.row, args.seeds, args.checkpoints, parse_variants(args.variants), args.eval_episodes)
     except ValueError as error:
         parser.error(str(error))
-    with open(os.path.join(args.out, "acting.md")) as f:
+    with open(study_path(args.out, args.row, ".md")) as f:
         print(f.read())
 
 
