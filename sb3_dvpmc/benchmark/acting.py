@@ -1,7 +1,8 @@
 r"""The acting study: the agents a benchmark saved, evaluated again under other acting settings.
 
 An acting setting (``model.set_acting``: MPCMFRL's ``horizon``, ``n_samples``, ``n_elites``,
-``sampler``, ``selection``, ``terminal_value``, ``planner_kwargs``, ...; DVPMC's planner settings)
+``sampler``, ``selection``, ``terminal_value``, ``planner_kwargs``, ``policy_proposals``, ...;
+DVPMC's planner settings)
 changes how a trained agent acts, not what it learned. MPCMFRL's data always come from its base
 policy, never from the planner (Hong, Pajarinen & Peters, "Model-based Lookahead Reinforcement
 Learning", 2019, https://arxiv.org/abs/1908.06012, Sec. 3.1), so the agent a run saved is the agent

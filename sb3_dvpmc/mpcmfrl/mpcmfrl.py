@@ -139,7 +139,7 @@ class MPCMFRL(ActingMixin, BaseAlgorithm):
     ``predict()`` (and so ``EvalCallback`` and ``evaluate_policy``) acts by lookahead;
     ``model.set_acting(lookahead=False)`` acts with the plain base policy (MF(S)/MF(D) in the paper).
     The acting settings (``horizon``, ``n_samples``, ``n_elites``, ``sampler``, ``selection``,
-    ``terminal_value``, ``lookahead``, ``planner_kwargs``) change on a trained model with
+    ``terminal_value``, ``lookahead``, ``planner_kwargs``, ``policy_proposals``) change on a trained model with
     :meth:`set_acting`, which is how the paper's ablations (and its MPC-CEM baseline's planner,
     ``sampler="cem"``) are evaluated on one training run. The MPC-Random and MPC-CEM baselines
     themselves, which collect their own data, are DVPMC settings (``objective="reward"``, see
