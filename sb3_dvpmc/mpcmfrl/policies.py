@@ -15,7 +15,7 @@ from sb3_dvpmc.common.ensemble import make_dynamics
 from sb3_dvpmc.common.frame import ModelFrame
 from sb3_dvpmc.common.models import RewardModel, TerminationModel
 from sb3_dvpmc.common.planners import PLANNER_SETTINGS, PlannerSettings, make_planner, planner_settings
-from sb3_dvpmc.common.rollout import ImaginedRollout, TransitionFn
+from sb3_dvpmc.common.rollout import Imagined, ImaginedRollout, TransitionFn
 
 #: ``fn(obs, action) -> next_obs`` on raw observations and env-unit actions (torch tensors).
 DynamicsFn = Callable[[th.Tensor, th.Tensor], th.Tensor]
@@ -269,14 +269,26 @@ class MPCMFRLPolicy(BasePolicy):
 
         :return: first actions ``(n_envs, n_samples, action_dim)`` (env units) and scores ``(n_envs, n_samples)``.
         """
-        imagined = self.make_rollout(generator)(
-            raw_obs,
-            policy=lambda step, state: self._sample_actions(state, generator),
-            n_sequences=self.settings.n_samples,
-            horizon=self.settings.horizon,
-        )
+        imagined = self._imagine(self.make_rollout(generator), raw_obs, self.settings.n_samples, generator)
         assert imagined.scores is not None
         return self.frame.unscale_action(imagined.actions[:, :, 0]), imagined.scores
+
+    def _imagine(
+        self,
+        rollout: ImaginedRollout,
+        raw_obs: th.Tensor,
+        n_sequences: int,
+        generator: th.Generator | None,
+        score: bool = True,
+    ) -> Imagined:
+        """``n_sequences`` trajectories per observation with actions from the sampler (Eq. 5), states from the model."""
+        return rollout(
+            raw_obs,
+            policy=lambda step, state: self._sample_actions(state, generator),
+            n_sequences=n_sequences,
+            horizon=self.settings.horizon,
+            score=score,
+        )
 
     def score_sequences(self, raw_obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """
@@ -320,13 +332,7 @@ class MPCMFRLPolicy(BasePolicy):
             rollout = self.make_rollout(generator)
             proposals = None
             if self.settings.policy_proposals:
-                proposals = rollout(
-                    raw_obs,
-                    policy=lambda step, state: self._sample_actions(state, generator),
-                    n_sequences=self.settings.policy_proposals,
-                    horizon=self.settings.horizon,
-                    score=False,
-                ).actions
+                proposals = self._imagine(rollout, raw_obs, self.settings.policy_proposals, generator, score=False).actions
             planned = make_planner(planner, self.action_dim)
             action, _ = planned.plan(raw_obs, rollout.score, generator=generator, proposals=proposals)
             return self.frame.unscale_action(action)
