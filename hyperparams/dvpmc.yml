@@ -30,7 +30,7 @@ Hopper-v5:
   n_timesteps: !!float 1e5
 
 # DVPMC's defaults to 100k steps against SAC, the locomotion benchmark's budget.
-# docs/benchmarks.md, "Locomotion at 30k env steps: the baseline of the ablation table"
+# docs/benchmarks.md, "Walker2d-v5 at 100k env steps"
 Walker2d-v5:
   policy: 'MlpPolicy'
   n_timesteps: !!float 1e5
