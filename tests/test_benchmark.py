@@ -45,6 +45,12 @@ def test_median_counts_unreached_seeds():
     assert stats.median_range([float("nan")]) == "-"
 
 
+def test_median_range_separator_keeps_negative_values_readable():
+    # The acting study's differences can be negative: "-5-+1" would be ambiguous, "-5, +1" is not.
+    assert stats.median_range([-5.0, 1.0, -2.0], "{:+.1f}", sep=", ") == "-2.0 [-5.0, +1.0]"
+    assert stats.median_range([-5.0, 1.0, float("nan")], "{:.0f}", sep=", ") == "-2 [-5, 1]"
+
+
 def test_iqm_is_the_25_percent_trimmed_mean():
     assert stats.iqm([1.0, 2.0, 3.0, 4.0]) == 2.5  # 1 of 4 cut at each end: (2 + 3) / 2
     assert stats.iqm([4.0, 1.0, 3.0, 2.0]) == 2.5  # order does not matter
