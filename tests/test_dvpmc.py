@@ -266,6 +266,29 @@ def test_deterministic_predict_is_repeatable_and_stochastic_is_not(trained_pendu
     assert any(not np.allclose(stochastic[0], s) for s in stochastic[1:])
 
 
+def test_predict_plans_in_inference_mode_and_matches_a_no_grad_plan(trained_pendulum, monkeypatch):
+    _, folder = trained_pendulum
+    model = DVPMC.load(folder / "model.zip", env=gym.make("Pendulum-v1"))
+    model.load_replay_buffer(folder / "buffer.pkl")
+    obs = sample_observations(gym.make("Pendulum-v1"), 3, seed=40)
+    modes: list[bool] = []
+    plan = model.policy.plan
+
+    def recording_plan(*args, **kwargs):
+        modes.append(th.is_inference_mode_enabled())
+        return plan(*args, **kwargs)
+
+    monkeypatch.setattr(model.policy, "plan", recording_plan)
+    action, _ = model.predict(obs, deterministic=True)
+    assert modes == [True]
+    # Autograd's bookkeeping was all that inference mode dropped: a no_grad plan acts the same.
+    with th.no_grad():
+        planned, _ = plan(th.as_tensor(obs, dtype=th.float32), None, deterministic=True)
+    np.testing.assert_allclose(action, model.policy.unscale_action(planned.numpy()), atol=1e-6)
+    # Training goes on after inference-mode planning (no inference tensor leaks into an update).
+    model.learn(20, reset_num_timesteps=False)
+
+
 # ------------------------------------------------------------------------------------ callbacks
 
 

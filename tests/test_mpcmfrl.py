@@ -884,6 +884,21 @@ def test_changed_acting_settings_are_checked_when_set(trained_lq):
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], before)
 
 
+def test_predict_looks_ahead_in_inference_mode(trained_lq, monkeypatch):
+    model = trained_lq
+    modes: list[bool] = []
+    plan = model.policy.plan
+
+    def recording_plan(*args, **kwargs):
+        modes.append(th.is_inference_mode_enabled())
+        return plan(*args, **kwargs)
+
+    monkeypatch.setattr(model.policy, "plan", recording_plan)
+    action, _ = model.predict(np.array([0.5, -0.2], dtype=np.float32), deterministic=True)
+    assert modes == [True]
+    assert np.all(np.isfinite(action))
+
+
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 @pytest.mark.parametrize("lookahead", [True, False])
 def test_predict_rejects_non_finite_observations(trained_lq, bad, lookahead):

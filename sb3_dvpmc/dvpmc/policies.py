@@ -388,7 +388,9 @@ class DVPMCPolicy(BasePolicy):
         memory = self.memory_from_state(state, obs.shape[0])
         if memory is not None and episode_start is not None:
             memory = self.planner.forget(memory, th.as_tensor(np.asarray(episode_start).reshape(-1), dtype=th.bool))
-        with th.no_grad():
+        # Inference mode, not only no_grad: it skips autograd's bookkeeping on each of the planner's
+        # many small ops, and nothing planned here is ever differentiated.
+        with th.inference_mode():
             action, memory = self.plan(obs, memory, deterministic=deterministic)
         actions = self.unscale_action(action.cpu().numpy().reshape((-1, *self.action_space.shape)))  # type: ignore[misc, arg-type]
         if not vectorized_env:

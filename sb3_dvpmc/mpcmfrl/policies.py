@@ -359,7 +359,8 @@ class MPCMFRLPolicy(BasePolicy):
         """Act by lookahead, or with the base policy if ``lookahead`` is off (see SB3's ``BasePolicy.predict``)."""
         if not np.all(np.isfinite(np.asarray(observation, dtype=np.float64))):
             raise ValueError("predict() got a non-finite observation (NaN or inf); MPCMFRL plans only from finite states.")
-        with th.no_grad():
+        # Inference mode, as in DVPMC: the lookahead's many small ops skip autograd's bookkeeping.
+        with th.inference_mode():
             return super().predict(observation, state, episode_start, deterministic)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
