@@ -26,6 +26,22 @@ def test_every_matrix_product_is_recorded_and_replayed():
     assert stats["gflops_planning"] == pytest.approx(flops / (stats["plan_ms"] / 1000) / 1e9)
 
 
+def test_products_are_recorded_in_inference_mode():
+    # predict plans in inference mode, where linear and matmul reach the recorder undecomposed.
+    net = nn.Sequential(nn.Linear(5, 16), nn.ReLU(), nn.Linear(16, 3))
+    x, y, z = th.randn(2, 32, 5), th.randn(4, 10, 7), th.randn(7, 6)
+
+    def plan() -> None:
+        with th.inference_mode():
+            net(x)  # two linear
+            y @ z  # one matmul, the (7, 6) operand broadcast over the batch of 4
+
+    stats = planning_throughput(plan, repeats=3)
+    assert stats["n_matmuls"] == 3
+    flops = 2 * 64 * (5 * 16 + 16 * 3) + 2 * 4 * 10 * 7 * 6
+    assert stats["gflops_planning"] == pytest.approx(flops / (stats["plan_ms"] / 1000) / 1e9)
+
+
 def test_a_call_without_matrix_products_is_refused():
     with pytest.raises(ValueError, match="no matrix multiplication"):
         planning_throughput(lambda: th.ones(3).sum())

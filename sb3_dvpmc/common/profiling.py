@@ -9,6 +9,7 @@ and reports the replay time as a fraction of the planning time: 1.0 means planni
 than its matrix products, 0.5 means half of the time goes elsewhere.
 """
 
+import math
 import statistics
 import time
 from collections.abc import Callable
@@ -18,7 +19,16 @@ import torch as th
 from torch.utils._python_dispatch import TorchDispatchMode
 
 _aten = th.ops.aten
-_MATMULS = {_aten.mm.default, _aten.addmm.default, _aten.bmm.default, _aten.baddbmm.default}
+# Under torch.inference_mode (how predict plans), linear and matmul reach the dispatcher whole
+# instead of as their addmm/mm/bmm parts, so they are recorded as products of their own.
+_MATMULS = {
+    _aten.mm.default,
+    _aten.addmm.default,
+    _aten.bmm.default,
+    _aten.baddbmm.default,
+    _aten.linear.default,
+    _aten.matmul.default,
+}
 
 
 class _MatmulRecorder(TorchDispatchMode):
@@ -36,6 +46,15 @@ class _MatmulRecorder(TorchDispatchMode):
 
 
 def _flops(func: Any, shapes: list[tuple[int, ...]]) -> float:
+    if func == _aten.linear.default:  # input (..., k), weight (n, k), optional bias
+        (*rows, k), (n, _) = shapes[0], shapes[1]
+        return 2.0 * math.prod(rows) * k * n
+    if func == _aten.matmul.default:  # (..., m, k) @ (..., k, n), batch dimensions broadcast
+        left, right = shapes[0], shapes[1]
+        m, k = (1, left[0]) if len(left) == 1 else left[-2:]
+        n = 1 if len(right) == 1 else right[-1]
+        batch = th.broadcast_shapes(tuple(left[:-2]), tuple(right[:-2]))
+        return 2.0 * math.prod(batch) * m * k * n
     if func in (_aten.mm.default, _aten.addmm.default):
         (m, k), (_, n) = shapes[-2], shapes[-1]
         return 2.0 * m * k * n
