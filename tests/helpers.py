@@ -346,3 +346,16 @@ class CountingCallback(BaseCallback):
 
     def _on_training_end(self) -> None:
         self.ended = True
+
+
+def record_inference_mode(monkeypatch: Any, policy: th.nn.Module) -> list[bool]:
+    """Wrap ``policy.plan`` so that every call appends whether it ran in inference mode to the returned list."""
+    modes: list[bool] = []
+    plan = policy.plan
+
+    def recording_plan(*args: Any, **kwargs: Any) -> Any:
+        modes.append(th.is_inference_mode_enabled())
+        return plan(*args, **kwargs)
+
+    monkeypatch.setattr(policy, "plan", recording_plan)
+    return modes

@@ -25,6 +25,7 @@ from .helpers import (
     check_actions,
     logged_values,
     read_progress,
+    record_inference_mode,
     sample_observations,
     short_eval_env,
     tiny_dvpmc_kwargs,
@@ -271,14 +272,8 @@ def test_predict_plans_in_inference_mode_and_matches_a_no_grad_plan(trained_pend
     model = DVPMC.load(folder / "model.zip", env=gym.make("Pendulum-v1"))
     model.load_replay_buffer(folder / "buffer.pkl")
     obs = sample_observations(gym.make("Pendulum-v1"), 3, seed=40)
-    modes: list[bool] = []
     plan = model.policy.plan
-
-    def recording_plan(*args, **kwargs):
-        modes.append(th.is_inference_mode_enabled())
-        return plan(*args, **kwargs)
-
-    monkeypatch.setattr(model.policy, "plan", recording_plan)
+    modes = record_inference_mode(monkeypatch, model.policy)
     action, _ = model.predict(obs, deterministic=True)
     assert modes == [True]
     # Autograd's bookkeeping was all that inference mode dropped: a no_grad plan acts the same.

@@ -25,7 +25,15 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from sb3_dvpmc import DVPMC, MPCMFRL
 from sb3_dvpmc.mpcmfrl.policies import MPCMFRLPolicy
 
-from .helpers import ToyEnv, check_actions, read_progress, sample_observations, state_dicts_equal, tiny_mpcmfrl_kwargs
+from .helpers import (
+    ToyEnv,
+    check_actions,
+    read_progress,
+    record_inference_mode,
+    sample_observations,
+    state_dicts_equal,
+    tiny_mpcmfrl_kwargs,
+)
 from .lq_env import LQEnv
 
 
@@ -886,14 +894,7 @@ def test_changed_acting_settings_are_checked_when_set(trained_lq):
 
 def test_predict_looks_ahead_in_inference_mode(trained_lq, monkeypatch):
     model = trained_lq
-    modes: list[bool] = []
-    plan = model.policy.plan
-
-    def recording_plan(*args, **kwargs):
-        modes.append(th.is_inference_mode_enabled())
-        return plan(*args, **kwargs)
-
-    monkeypatch.setattr(model.policy, "plan", recording_plan)
+    modes = record_inference_mode(monkeypatch, model.policy)
     action, _ = model.predict(np.array([0.5, -0.2], dtype=np.float32), deterministic=True)
     assert modes == [True]
     assert np.all(np.isfinite(action))
