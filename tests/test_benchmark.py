@@ -114,6 +114,26 @@ def test_partial_runs_are_read_only_on_request(tmp_path):
     assert [r["mean_return"] for r in runs.read_runs(str(tmp_path), include_partial=True)[("mpcmfrl", 0)]] == [5.0]
 
 
+def test_a_row_with_one_evaluation_is_drawn(tmp_path, monkeypatch):
+    # A row run to a shorter budget than the others may have one evaluation: a line through one
+    # point draws nothing, so the plot must mark its points.
+    import matplotlib.figure
+
+    from sb3_dvpmc.benchmark.report import plot
+
+    (tmp_path / "runs").mkdir()
+    header = ",".join(runs.RUN_FIELDS)
+    (tmp_path / "runs" / "a_seed0.csv").write_text(header + "\na,0,100,1.0,0.0,1.0,1.0\na,0,200,2.0,0.0,2.0,1.0\n")
+    (tmp_path / "runs" / "b_seed0.csv").write_text(header + "\nb,0,100,3.0,0.0,1.0,1.0\n")
+    saved = []
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda fig, *args, **kwargs: saved.append(fig))
+    plot(str(tmp_path), "Test-v0", None, ["a", "b"])
+    (ax,) = saved[0].axes
+    single = next(line for line in ax.get_lines() if line.get_label().startswith("b "))
+    assert list(single.get_xdata()) == [100]
+    assert single.get_marker() not in ("None", "", " ", None) and single.get_markersize() > 0
+
+
 def test_a_claim_of_a_dead_process_is_taken_over(tmp_path):
     path = str(tmp_path / "runs" / "x_seed0.claim")
     assert runs.claim(path) and not runs.claim(path)  # this process holds it

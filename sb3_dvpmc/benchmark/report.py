@@ -135,7 +135,9 @@ def plot(out_dir: str, env_id: str, threshold: float | None, algos: Sequence[str
         steps = np.array([row["timesteps"] for row in curves[0][:length]])
         curve_values = np.array([[row[key] for row in c[:length]] for c in curves])
         seeds = f"{len(curves)} seed" + ("s" if len(curves) != 1 else "")
-        (line,) = ax.plot(steps, np.median(curve_values, axis=0), label=f"{algo} (median of {seeds})")
+        # Markers keep a row with a single evaluation visible: a one-point line draws nothing.
+        median_curve = np.median(curve_values, axis=0)
+        (line,) = ax.plot(steps, median_curve, marker="o", markersize=3, label=f"{algo} (median of {seeds})")
         ax.fill_between(steps, curve_values.min(axis=0), curve_values.max(axis=0), alpha=0.2)
         for curve in curves:
             if len(curve) > length:
