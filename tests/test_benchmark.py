@@ -7,12 +7,13 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+import matplotlib.figure
 import numpy as np
 import pytest
 
 from sb3_dvpmc.benchmark import protocol, runs, stats
 from sb3_dvpmc.benchmark.__main__ import main
-from sb3_dvpmc.benchmark.report import summarize
+from sb3_dvpmc.benchmark.report import plot, summarize
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -117,10 +118,6 @@ def test_partial_runs_are_read_only_on_request(tmp_path):
 def test_a_row_with_one_evaluation_is_drawn(tmp_path, monkeypatch):
     # A row run to a shorter budget than the others may have one evaluation: a line through one
     # point draws nothing, so the plot must mark its points.
-    import matplotlib.figure
-
-    from sb3_dvpmc.benchmark.report import plot
-
     (tmp_path / "runs").mkdir()
     header = ",".join(runs.RUN_FIELDS)
     (tmp_path / "runs" / "a_seed0.csv").write_text(header + "\na,0,100,1.0,0.0,1.0,1.0\na,0,200,2.0,0.0,2.0,1.0\n")
