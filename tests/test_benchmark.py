@@ -3,6 +3,7 @@
 import csv
 import json
 import math
+import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -294,6 +295,31 @@ def test_tiny_benchmark_writes_csv_table_and_plot(tmp_path):
     assert table["dvpmc"]["seeds"] == "1" and "return at 200, median [range] (x td3)" in table["dvpmc"]
     assert (out / "learning_curve.png").stat().st_size > 0
     assert json.loads((out / "command.json").read_text())["args"]["algos"] == ["dvpmc", "dvpmc-h3", "td3"]
+
+
+def test_each_run_records_its_own_command_and_the_folder_keeps_its_first(tmp_path, capsys):
+    out = tmp_path / "bench"
+    first = ["--env", "Pendulum-v1", "--algos", "td3", "--seeds", "1", "--budget", "100", "--eval-freq", "100"]
+    first += ["--eval-episodes", "1", "--workers", "1", "--out", str(out)]
+    main(first)
+    claim = out / "runs" / "td3_seed1.claim"
+    claim.write_text(str(os.getpid()))  # a live process runs seed 1
+    main([*first, "--seeds", "2"])
+    assert "skipped (finished, or run by another process): " + str(out / "runs" / "td3_seed1.csv") in capsys.readouterr().out
+    assert not (out / "runs" / "td3_seed1.csv").exists()
+    claim.unlink()
+    second = [*first, "--seeds", "2", "--eval-episodes", "2"]
+    main(second)
+    assert "finished " + str(out / "runs" / "td3_seed1.csv") in capsys.readouterr().out
+
+    def command(name: str) -> dict[str, Any]:
+        return json.loads((out / name).read_text())
+
+    assert command("command.json")["argv"] == first
+    assert command("runs/td3_seed0.json")["command"]["argv"] == first
+    assert command("runs/td3_seed1.json")["command"]["argv"] == second
+    assert command("runs/td3_seed1.json")["command"]["args"]["eval_episodes"] == 2
+    assert command("runs/td3_seed1.json")["act_ms_batch1"] > 0  # the latency is still there
 
 
 def test_evaluation_envs_get_the_rows_env_kwargs(tmp_path):

@@ -18,8 +18,10 @@ folder (each run is claimed by one process). Every ``--eval-freq`` env steps the
 ``--eval-episodes`` deterministic episodes side by side; each evaluation is appended to
 ``<out>/runs/<algo>_seed<k>.csv.partial``, which loses its ``.partial`` suffix when the run is
 complete, so an interrupted benchmark resumes with the runs it has not finished. Training wall-clock
-excludes evaluation time. ``summary.csv``, ``summary.md`` (median [range] and IQM [95% bootstrap CI]
-over seeds) and ``learning_curve.png`` are rebuilt from all run files. ``--save-models`` keeps the
+excludes evaluation time. Each finished run's ``<algo>_seed<k>.json`` holds its action latency and
+the command that ran it; ``command.json`` keeps the first command run on the folder. ``summary.csv``,
+``summary.md`` (median [range] and IQM [95% bootstrap CI] over seeds) and ``learning_curve.png`` are
+rebuilt from all run files. ``--save-models`` keeps the
 agent of every evaluation and ``--save-datasets`` each run's transitions, for later studies
 (:mod:`sb3_dvpmc.benchmark.data_source`).
 """
@@ -28,6 +30,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
@@ -128,11 +131,16 @@ def main(argv: Sequence[str] | None = None) -> None:
             if (algo, seed) not in done
         ]
         machine = {"machine": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count()}
-        with open(os.path.join(out_dir, "command.json"), "w") as f:
-            json.dump({"argv": list(argv) if argv is not None else None, "args": vars(args), **machine}, f, indent=2)
+        command = {"argv": list(sys.argv[1:] if argv is None else argv), "args": vars(args), **machine}
+        for cfg in configs:
+            cfg.command = command
+        folder_command = os.path.join(out_dir, "command.json")
+        if not os.path.exists(folder_command):  # a later command adding runs keeps the folder's first one
+            with open(folder_command, "w") as f:
+                json.dump(command, f, indent=2)
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
-            for path in pool.map(run_one, configs):
-                print("finished", path, flush=True)
+            for path, trained in pool.map(run_one, configs):
+                print("finished" if trained else "skipped (finished, or run by another process):", path, flush=True)
     print(summarize(out_dir, args.threshold, args.algos, args.checkpoints, args.include_partial, args.ratio_to))
     print("plot:", plot(out_dir, args.env, args.threshold, args.algos, args.include_partial))
 

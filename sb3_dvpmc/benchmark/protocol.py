@@ -251,6 +251,8 @@ class RunConfig:
     :param save_models: Save the agent (and its ``VecNormalize``) at every evaluation.
     :param stop_at: End the run at the first evaluation whose metric reaches this (``None``: the budget).
     :param save_dataset: Save the agent's stored transitions at the end (:func:`save_dataset`).
+    :param command: The benchmark command that started the run (its arguments and the machine),
+        kept in the run's ``.json`` so every run says how it was made, whichever command ran the others.
     """
 
     algo: str
@@ -264,6 +266,7 @@ class RunConfig:
     save_models: bool = False
     stop_at: float | None = None
     save_dataset: bool = False
+    command: dict[str, Any] = field(default_factory=dict)
 
 
 class PeriodicEval(BaseCallback):
@@ -316,11 +319,11 @@ class PeriodicEval(BaseCallback):
         return cfg.stop_at is None or first_metric < cfg.stop_at
 
 
-def run_one(cfg: RunConfig) -> str:
+def run_one(cfg: RunConfig) -> tuple[str, bool]:
     """Train one (row, seed) with periodic evaluations, unless it is finished or claimed by another process.
 
     :param cfg: The run.
-    :return: The path of its (first) run file.
+    :return: The path of its (first) run file, and whether this call trained it.
     """
     import torch as th
 
@@ -328,7 +331,7 @@ def run_one(cfg: RunConfig) -> str:
     paths = [runs.run_path(cfg.out_dir, name, cfg.seed) for name, _, _ in variants(cfg.algo)]
     claim_path = runs.run_path(cfg.out_dir, cfg.algo, cfg.seed, ".claim")
     if os.path.exists(paths[0]) or not runs.claim(claim_path):
-        return paths[0]  # finished already, or being run by another benchmark process on the same folder
+        return paths[0], False  # finished already, or being run by another benchmark process on the same folder
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
@@ -345,8 +348,9 @@ def run_one(cfg: RunConfig) -> str:
     model.learn(cfg.budget, callback=[*callbacks, PeriodicEval(cfg, eval_env)])
     if cfg.save_dataset:
         save_dataset(model, dataset_path(cfg.out_dir, cfg.algo, cfg.seed))
-    runs.finish(paths, claim_path, timing(model, cfg.algo, cfg.env_id, make_kwargs=make_kwargs))
-    return paths[0]
+    info = {**timing(model, cfg.algo, cfg.env_id, make_kwargs=make_kwargs), "command": cfg.command}
+    runs.finish(paths, claim_path, info)
+    return paths[0], True
 
 
 def agent_stem(out_dir: str, row: str, seed: int, step: int) -> str:

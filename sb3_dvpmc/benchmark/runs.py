@@ -1,6 +1,6 @@
 """
 Run storage: one CSV per (row, seed) in ``<out>/runs/``, appended to ``<row>_seed<k>.csv.partial`` at
-every evaluation and renamed to ``.csv`` when the run is complete, with the run's timing in ``.json``;
+every evaluation and renamed to ``.csv`` when the run is complete, with the run's timing and command in ``.json``;
 a ``.claim`` file names the process running it, so several benchmark commands can share one folder.
 """
 
@@ -21,7 +21,7 @@ def run_path(out_dir: str, name: str, seed: int, suffix: str = ".csv") -> str:
     :param out_dir: The benchmark folder.
     :param name: Row name (an algorithm, a labelled setting or an ablation row).
     :param seed: The run's seed.
-    :param suffix: ``.csv`` (evaluations), ``.json`` (timing) or ``.claim``.
+    :param suffix: ``.csv`` (evaluations), ``.json`` (timing and command) or ``.claim``.
     """
     return os.path.join(out_dir, "runs", f"{name}_seed{seed}{suffix}")
 
@@ -64,15 +64,15 @@ def append_row(path: str, row: dict[str, Any]) -> None:
         writer.writerow(row)
 
 
-def finish(paths: list[str], claim_path: str, timing: dict[str, float]) -> None:
-    """Complete one training run: write its timing next to its first file, drop ``.partial`` and release the claim.
+def finish(paths: list[str], claim_path: str, info: dict[str, Any]) -> None:
+    """Complete one training run: write its information next to its first file, drop ``.partial`` and release the claim.
 
     :param paths: The run files of one training run (one per evaluated row, its own first).
     :param claim_path: Its claim file.
-    :param timing: ms per action and matmul share.
+    :param info: ms per action and matmul share, and the command that ran it.
     """
     with open(paths[0][: -len(".csv")] + ".json", "w") as f:
-        json.dump(timing, f)
+        json.dump(info, f)
     for path in paths:
         os.replace(path + ".partial", path)
     os.remove(claim_path)
