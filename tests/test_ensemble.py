@@ -255,7 +255,7 @@ def member_adds_its_index(n_members: int, obs_dim: int = 2, fixed_dim: int = 0) 
         ensemble.head.bias.zero_()
         ensemble.head.bias[:, 0, :moving] = th.arange(n_members, dtype=th.float32)[:, None]
         ensemble.head.bias[:, 0, moving:] = -30.0  # log-variance at the lower bound
-        ensemble.delta_normalizer.var.fill_(1.0 - ensemble.delta_normalizer.epsilon)  # std exactly 1
+    ensemble.delta_normalizer.set_statistics(0.0, 1.0 - ensemble.delta_normalizer.epsilon)  # std exactly 1
     return ensemble
 
 
@@ -305,8 +305,7 @@ def test_sampling_noise_follows_the_predicted_std_and_the_generator():
     ensemble = member_adds_its_index(2, obs_dim=1)
     with th.no_grad():
         ensemble.head.bias[:, 0, 1] = 2.0 * np.log(0.5)  # std 0.5 in normalised units
-        ensemble.delta_normalizer.var.fill_(4.0 - ensemble.delta_normalizer.epsilon)  # times 2 in raw units
-        ensemble.delta_normalizer.mean.fill_(1.0)
+    ensemble.delta_normalizer.set_statistics(1.0, 4.0 - ensemble.delta_normalizer.epsilon)  # times 2 in raw units
     batch = 4000
     fn = ensemble.make_propagator(batch, "tsinf", generator=th.Generator().manual_seed(3))
     with th.no_grad():

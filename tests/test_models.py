@@ -30,6 +30,17 @@ def test_normalizer_statistics_and_inverse():
     th.testing.assert_close(norm.unnormalize(z), th.as_tensor(data), atol=1e-4, rtol=1e-4)
 
 
+def test_normalizer_loaded_from_a_state_dict_uses_the_loaded_statistics():
+    saved = Normalizer((2,))
+    saved.set_statistics(th.tensor([1.0, -1.0]), th.tensor([4.0, 0.25]))
+    assert set(saved.state_dict()) == {"mean", "var"}  # what save() writes, as before the std was kept
+    loaded = Normalizer((2,))
+    loaded.load_state_dict(saved.state_dict())
+    x = th.tensor([[3.0, 0.0]])
+    th.testing.assert_close(loaded.normalize(x), th.tensor([[1.0, 2.0]]))
+    th.testing.assert_close(loaded.unnormalize(loaded.normalize(x)), x)
+
+
 def test_normalizer_ignores_empty_and_rejects_non_finite():
     norm = Normalizer((2,))
     norm.set_from_data(np.zeros((0, 2)))
@@ -115,8 +126,7 @@ def test_predictive_model_forward_adds_unnormalised_delta():
     th.manual_seed(0)
     model = PredictiveModel(3, 1, [8])
     model.obs_normalizer.set_from_data(np.random.default_rng(0).normal(size=(50, 3)))
-    model.delta_normalizer.mean.fill_(2.0)
-    model.delta_normalizer.var.fill_(9.0)
+    model.delta_normalizer.set_statistics(2.0, 9.0)
     obs, act = th.randn(5, 3), th.rand(5, 1) * 2 - 1
     with th.no_grad():
         expected = obs + 3.0 * model.predict_normalized(obs, act) + 2.0

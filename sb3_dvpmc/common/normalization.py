@@ -1,5 +1,7 @@
 """Normalisation layers whose statistics come from SB3's ``RunningMeanStd``."""
 
+from typing import Any
+
 import numpy as np
 import torch as th
 from stable_baselines3.common.running_mean_std import RunningMeanStd
@@ -20,6 +22,7 @@ class Normalizer(nn.Module):
 
     mean: th.Tensor
     var: th.Tensor
+    std: th.Tensor
 
     def __init__(self, shape: tuple[int, ...], epsilon: float = 1e-8) -> None:
         super().__init__()
@@ -27,10 +30,19 @@ class Normalizer(nn.Module):
         self.epsilon = epsilon
         self.register_buffer("mean", th.zeros(shape))
         self.register_buffer("var", th.ones(shape))
+        # Derived from var once per change instead of at every call (planners normalise at every
+        # imagined step); not saved, so saved agents keep their two buffers and load as before.
+        self.register_buffer("std", th.ones(shape), persistent=False)
+        self._update_std()
+        self.register_load_state_dict_post_hook(Normalizer._after_load)  # a function, so the module still pickles
 
-    @property
-    def std(self) -> th.Tensor:
-        return th.sqrt(self.var + self.epsilon)
+    @staticmethod
+    def _after_load(module: "Normalizer", incompatible_keys: Any) -> None:
+        module._update_std()
+
+    def _update_std(self) -> None:
+        with th.no_grad():
+            self.std.copy_(th.sqrt(self.var + self.epsilon))
 
     def set_from_data(self, data: np.ndarray) -> None:
         """
@@ -44,8 +56,20 @@ class Normalizer(nn.Module):
             raise ValueError("Cannot compute normalisation statistics: the data contain NaN or inf values.")
         rms = RunningMeanStd(shape=self.shape)
         rms.update(data.reshape(-1, *self.shape))
-        self.mean.copy_(th.as_tensor(rms.mean, dtype=th.float32))
-        self.var.copy_(th.as_tensor(rms.var, dtype=th.float32))
+        self.set_statistics(th.as_tensor(rms.mean, dtype=th.float32), th.as_tensor(rms.var, dtype=th.float32))
+
+    def set_statistics(self, mean: th.Tensor | float, var: th.Tensor | float) -> None:
+        """
+        Replace the statistics (the only way to change them besides :meth:`set_from_data` and
+        ``load_state_dict``, which keep the standard deviation in step).
+
+        :param mean: The mean, broadcast to ``shape``.
+        :param var: The variance, broadcast to ``shape``.
+        """
+        with th.no_grad():
+            self.mean.copy_(th.as_tensor(mean, dtype=th.float32).expand(self.shape))
+            self.var.copy_(th.as_tensor(var, dtype=th.float32).expand(self.shape))
+        self._update_std()
 
     def normalize(self, x: th.Tensor) -> th.Tensor:
         return (x - self.mean) / self.std
