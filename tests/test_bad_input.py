@@ -75,6 +75,13 @@ def test_n_step_targets_on_goal_based_tasks_are_rejected():
         DVPMC("MultiInputPolicy", PointGoalEnv(), replay_buffer_class=HerReplayBuffer, n_steps=3)
 
 
+def test_value_expansion_on_goal_based_tasks_is_rejected():
+    with pytest.raises(ValueError, match=r"value_expansion is supported for Box observations only"):
+        DVPMC(
+            "MultiInputPolicy", PointGoalEnv(), replay_buffer_class=HerReplayBuffer, prior_fraction=0.25, value_expansion=2
+        )
+
+
 def test_n_step_buffer_with_another_gamma_is_rejected():
     # The buffer's returns would be discounted with 0.99, the bootstrap with 0.9.
     with pytest.raises(ValueError, match=r"gamma=0\.99.*algorithm's gamma is 0\.9"):
@@ -114,6 +121,10 @@ def test_n_step_buffer_with_another_gamma_is_rejected():
         ({"n_values": 3, "value_penalty": -0.5}, r"value_penalty=-0\.5: it must be a finite number >= 0"),
         ({"n_values": 3, "value_penalty": float("inf")}, r"value_penalty=inf"),
         ({"value_penalty": 1.0}, r"value_penalty=1\.0 needs n_values >= 2"),
+        ({"value_expansion": -1, "prior_fraction": 0.25}, r"value_expansion=-1: it must be an integer >= 0"),
+        ({"value_expansion": 2.0, "prior_fraction": 0.25}, r"value_expansion=2\.0: it must be an integer"),
+        ({"value_expansion": 3}, r"value_expansion=3: it needs the policy prior.*prior_fraction > 0"),
+        ({"value_expansion": 3, "prior_fraction": 0.25, "objective": "value"}, r"value_expansion=3.*objective='reward_value'"),
     ],
 )
 def test_invalid_hyperparameters_are_rejected(kwargs, match):

@@ -262,3 +262,51 @@ def test_one_value_head_keeps_the_single_network_layout():
         "value.net.4.bias",
     ]
     assert model.policy.value.n_heads == 1
+
+
+# --------------------------------------------------------------------------- value expansion
+
+
+def imagined_bootstrap(model: DVPMC, obs: th.Tensor, horizon: int, v_target: float) -> th.Tensor:
+    """By hand: the prior acts for ``horizon`` steps through the fitted models from ``obs``, and the
+    discounted predicted rewards, cut by the predicted terminations once the classifier has seen
+    one, end with the target value."""
+    policy = model.policy
+    state, alive, total = obs, th.ones(len(obs)), th.zeros(len(obs))
+    with th.no_grad():
+        for k in range(horizon):
+            action = policy.prior(state)
+            next_state = policy.dynamics(state, action)
+            total = total + GAMMA**k * alive * policy.reward_model(state, action, next_state)
+            if policy.termination_seen:
+                alive = alive * (1.0 - policy.termination_model(next_state))
+            state = next_state
+    return total + GAMMA**horizon * alive * v_target
+
+
+def test_value_expansion_bootstraps_with_the_priors_imagined_return():
+    model = make_model(prior_fraction=0.5, value_expansion=2, model_gradient_steps=50)
+    fill(model, TRANSITIONS, copies=4)
+    obs = th.as_tensor(np.eye(3, dtype=np.float32))
+    constant_value_model(model, v=0.5, v_target=10.0)
+    # TD(0) until the prior was fitted: it has nothing to imagine with.
+    th.testing.assert_close(model._bootstrap(obs), th.full((3,), 10.0))
+    model.fit_models()
+    assert model.policy.prior_fitted and model.policy.termination_seen
+    expected = imagined_bootstrap(model, obs, horizon=2, v_target=10.0)
+    th.testing.assert_close(model._bootstrap(obs), expected)
+    # Not the plain target, and not a rollout that ignored the terminations (B -> C terminates).
+    assert (expected - 10.0).abs().max() > 0.1
+    model.policy.termination_seen.fill_(False)
+    assert (model._bootstrap(obs) - expected).abs().max() > 1e-3
+
+
+def test_value_expansion_enters_the_td_target():
+    model = make_model(prior_fraction=0.5, value_expansion=3, learning_rate=1e-3, model_gradient_steps=50)
+    fill(model, [(A, B, 2.0, False, False)], copies=4)
+    model.fit_models()  # fitted now, so train() does not refit before its update
+    constant_value_model(model, v=0.5, v_target=10.0)
+    expanded = imagined_bootstrap(model, th.as_tensor(one_hot(B))[None], horizon=3, v_target=10.0).item()
+    model.train(gradient_steps=1, batch_size=8)
+    expected_target = 2.0 + GAMMA * expanded
+    assert model.logger.name_to_value["train/value_loss"] == pytest.approx((0.5 - expected_target) ** 2, rel=1e-4)

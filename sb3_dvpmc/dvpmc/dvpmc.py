@@ -123,6 +123,15 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         :class:`~sb3_dvpmc.common.models.ValueModel`), in the planner's scores and in the TD targets.
     :param value_penalty: The factor of the heads' standard deviation in that bound, at least 0
         (0: the mean of the heads); needs ``n_values >= 2``.
+    :param value_expansion: Imagined steps H of model-based value expansion in the TD targets, at
+        least 0 (default 0: the target bootstraps with :math:`V_{target}(s')`). With H > 0 the policy
+        prior acts for H steps from :math:`s'` through the fitted models, and the target bootstraps
+        with that rollout's ``"reward_value"`` score,
+        :math:`\\sum_{k<H} \\gamma^k c_k \\hat r_k + \\gamma^H c_H V_{target}(\\hat s_H)` (Feinberg et
+        al., "Model-Based Value Estimation for Efficient Model-Free Reinforcement Learning", 2018,
+        https://arxiv.org/abs/1803.00101, Eq. 3, with the prior in place of the actor). Needs the
+        prior (``prior_fraction > 0``), which stands in for the planner in imagination, and
+        ``objective="reward_value"``; TD(0) until the prior is first fitted; Box observations only.
     :param planner: Planner name: ``"cem"`` (the paper's), ``"mppi"``, ``"icem"`` or ``"random"`` (random shooting; see
         :mod:`sb3_dvpmc.common.planners` and ``docs/dvpmc.md``).
     :param objective: Trajectory score, ``"reward_value"`` (default), ``"value"`` (the paper's) or
@@ -213,6 +222,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         n_steps: int = 1,
         n_values: int = 1,
         value_penalty: float = 0.0,
+        value_expansion: int = 0,
         planner: str = "cem",
         objective: str = "reward_value",
         horizon: int = 10,
@@ -255,6 +265,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             n_steps=n_steps,
             n_values=n_values,
             value_penalty=value_penalty,
+            value_expansion=value_expansion,
         )
         acting = dict(
             planner=planner,
@@ -300,6 +311,11 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             check_n_step_buffer(n_steps, gamma, env.observation_space, replay_buffer_class, replay_buffer_kwargs)
             if is_goal_based(env.observation_space, replay_buffer_class):
                 check_goal_env(env)
+                if value_expansion:
+                    raise ValueError(
+                        "DVPMC's value_expansion is supported for Box observations only, not on goal-based "
+                        "tasks (HerReplayBuffer relabels goals that an imagined rollout would not)."
+                    )
                 if reward_fn is not None:
                     raise ValueError(
                         "DVPMC on a goal-based task takes its rewards from the env's compute_reward; "
@@ -348,6 +364,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         self.ensemble_kwargs = ensemble_settings or None
         self.n_values = int(n_values)
         self.value_penalty = float(value_penalty)
+        self.value_expansion = int(value_expansion)
 
         self._last_model_fit_step = -1
         self._episodes_since_model_fit = 0
@@ -389,6 +406,16 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             raise bad("prior_objective", f"supported objectives are {list(PRIOR_OBJECTIVES)}")
         if not is_int(params["n_steps"]) or params["n_steps"] < 1:
             raise bad("n_steps", "it must be an integer >= 1 (1: TD(0) targets)")
+        if not is_int(params["value_expansion"]) or params["value_expansion"] < 0:
+            raise bad("value_expansion", "it must be an integer >= 0 (0: no expansion)")
+        if params["value_expansion"] > 0 and params["prior_fraction"] == 0:
+            raise bad("value_expansion", "it needs the policy prior, whose actions it imagines: set prior_fraction > 0")
+        if params["value_expansion"] > 0 and params["objective"] != "reward_value":
+            raise bad(
+                "value_expansion",
+                f"it sums predicted rewards and ends with the value: it needs objective='reward_value', "
+                f"not {params['objective']!r}",
+            )
         try:
             check_value_ensemble(params["n_values"], params["value_penalty"])
         except ValueError as error:
@@ -620,6 +647,19 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         first_position = -(-self.learning_starts // self.n_envs)  # ceil: one position holds n_envs transitions
         return np.arange(first_position * self.n_envs, n_total)
 
+    def _bootstrap(self, next_obs: th.Tensor) -> th.Tensor:
+        """The value a TD target bootstraps with at ``next_obs``: :math:`V_{target}(s')`, or with
+        ``value_expansion`` H > 0 and a fitted prior the score of the prior's H imagined steps from it."""
+        policy = self.policy
+        if self.value_expansion == 0 or not bool(policy.prior_fitted):
+            return policy.value_target(next_obs)
+        prior = policy.prior
+        assert prior is not None
+        rollout = policy.make_rollout(value_fn=policy.value_target)
+        imagined = rollout(next_obs, policy=lambda step, state: prior(state), horizon=self.value_expansion, particles=False)
+        assert imagined.scores is not None
+        return imagined.scores[:, 0]
+
     def _skip_update(self, what: str) -> None:
         self._n_skipped_updates += 1
         if self._n_skipped_updates == 1:
@@ -657,7 +697,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             with th.no_grad():
                 # With several heads, value_target is their lower confidence bound: every head
                 # regresses on the same pessimistic target.
-                target = data.rewards.flatten() + (1.0 - data.dones.flatten()) * discounts * value_target(next_obs)
+                target = data.rewards.flatten() + (1.0 - data.dones.flatten()) * discounts * self._bootstrap(next_obs)
             heads = value.heads(obs)
             loss = F.mse_loss(heads, target.expand_as(heads))
             if not th.isfinite(loss):

@@ -1,5 +1,6 @@
 """Policy of DVPMC: the learned models plus the planner that acts through them."""
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -281,8 +282,11 @@ class DVPMCPolicy(BasePolicy):
 
         return wrapped
 
-    def make_rollout(self) -> ImaginedRollout:
-        """The imagined rollout of the current models and settings, scored by :attr:`objective`."""
+    def make_rollout(self, value_fn: Callable[[th.Tensor], th.Tensor] | None = None) -> ImaginedRollout:
+        """The imagined rollout of the current models and settings, scored by :attr:`objective`.
+
+        :param value_fn: The value of its states (``None``: the value model), e.g. the target network.
+        """
         reward_fn: TransitionFn | None
         if self.goal_based:
             reward_fn = self.goal_reward
@@ -306,7 +310,8 @@ class DVPMCPolicy(BasePolicy):
                 return model(next_obs)
 
         dynamics = self._planning_module("dynamics")
-        return ImaginedRollout(dynamics, self._planning_module("value"), reward_fn, termination_fn, self.objective, self.gamma)
+        value = self._planning_module("value") if value_fn is None else value_fn
+        return ImaginedRollout(dynamics, value, reward_fn, termination_fn, self.objective, self.gamma)
 
     def plan(
         self, obs: th.Tensor, memory: PlannerMemory | None = None, deterministic: bool = False
