@@ -310,3 +310,15 @@ def test_value_expansion_enters_the_td_target():
     model.train(gradient_steps=1, batch_size=8)
     expected_target = 2.0 + GAMMA * expanded
     assert model.logger.name_to_value["train/value_loss"] == pytest.approx((0.5 - expected_target) ** 2, rel=1e-4)
+
+
+def test_value_expansion_travels_with_save_and_load(tmp_path):
+    model = make_model(prior_fraction=0.5, value_expansion=3, model_gradient_steps=20)
+    fill(model, TRANSITIONS, copies=4)
+    model.fit_models()
+    model.save(tmp_path / "mve.zip")
+    loaded = DVPMC.load(tmp_path / "mve.zip", env=ChainEnv())
+    assert loaded.value_expansion == 3 and loaded.policy.prior_fitted
+    obs = th.as_tensor(np.eye(3, dtype=np.float32))
+    with th.no_grad():
+        th.testing.assert_close(loaded._bootstrap(obs), model._bootstrap(obs))
