@@ -672,7 +672,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         (Algorithm 1 lines 15-16): the target is :math:`r + \\gamma (1 - d) V_{target}(s')`
         with :math:`d` the ``terminated`` flag only, so time-limit truncations bootstrap. With n-step
         returns (``n_steps > 1``) :math:`r` is the discounted sum and :math:`\\gamma` the buffer's
-        per-sample :math:`\\gamma^k`.
+        per-sample :math:`\\gamma^k`; with ``value_expansion`` the bootstrap goes through the
+        models (:meth:`_bootstrap`).
         """
         assert self.replay_buffer is not None
         if self._model_fit_due():
