@@ -129,7 +129,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         with that rollout's ``"reward_value"`` score,
         :math:`\\sum_{k<H} \\gamma^k c_k \\hat r_k + \\gamma^H c_H V_{target}(\\hat s_H)` (Feinberg et
         al., "Model-Based Value Estimation for Efficient Model-Free Reinforcement Learning", 2018,
-        https://arxiv.org/abs/1803.00101, Eq. 3, with the prior in place of the actor). Needs the
+        https://arxiv.org/abs/1803.00101, with the prior in place of the actor). Needs the
         prior (``prior_fraction > 0``), which stands in for the planner in imagination, and
         ``objective="reward_value"``; TD(0) until the prior is first fitted; Box observations only.
     :param planner: Planner name: ``"cem"`` (the paper's), ``"mppi"``, ``"icem"`` or ``"random"`` (random shooting; see
