@@ -123,17 +123,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     if not args.summarize_only:
         done = read_runs(out_dir)
         stop_at = args.threshold if args.stop_at_threshold else None
+        machine = {"machine": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count()}
+        command = {"argv": list(sys.argv[1:] if argv is None else argv), "args": vars(args), **machine}
         configs = [
             RunConfig(algo, seed, args.env, args.budget, args.eval_freq, args.eval_episodes, out_dir,
-                      args.algo_kwargs.get(algo, {}), args.save_models, stop_at, args.save_datasets)  # fmt: skip
+                      args.algo_kwargs.get(algo, {}), args.save_models, stop_at, args.save_datasets, command)  # fmt: skip
             for seed in range(args.seeds)  # seed-major, so every algorithm has results early
             for algo in args.algos
             if (algo, seed) not in done
         ]
-        machine = {"machine": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count()}
-        command = {"argv": list(sys.argv[1:] if argv is None else argv), "args": vars(args), **machine}
-        for cfg in configs:
-            cfg.command = command
         folder_command = os.path.join(out_dir, "command.json")
         if not os.path.exists(folder_command):  # a later command adding runs keeps the folder's first one
             with open(folder_command, "w") as f:

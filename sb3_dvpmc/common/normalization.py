@@ -34,11 +34,10 @@ class Normalizer(nn.Module):
         # imagined step); not saved, so saved agents keep their two buffers and load as before.
         self.register_buffer("std", th.ones(shape), persistent=False)
         self._update_std()
-        self.register_load_state_dict_post_hook(Normalizer._after_load)  # a function, so the module still pickles
 
-    @staticmethod
-    def _after_load(module: "Normalizer", incompatible_keys: Any) -> None:
-        module._update_std()
+    def _load_from_state_dict(self, *args: Any, **kwargs: Any) -> None:
+        super()._load_from_state_dict(*args, **kwargs)
+        self._update_std()  # load_state_dict replaced mean and var
 
     def _update_std(self) -> None:
         with th.no_grad():
