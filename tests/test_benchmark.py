@@ -263,6 +263,7 @@ def test_labelled_rows_build_their_algorithm_with_their_own_settings():
         (["--algos", "dvpmc", "--algo-kwargs", '{"dvpmc": {"horizn": 3}}'], "['horizn'] given with --algo-kwargs"),
         (["--stop-at-threshold"], "--stop-at-threshold needs --threshold"),
         (["--seeds", "0"], "must be >= 1"),
+        (["--algos", "td3", "mpcmfrl", "--resumable"], "--resumable supports the rows of ['dvpmc', 'sac', 'td3']"),
     ],
 )
 def test_bad_arguments_are_refused_before_any_training(argv, message, tmp_path, capsys):
@@ -337,6 +338,93 @@ def test_a_run_can_stop_at_its_first_evaluation_at_the_threshold(tmp_path):
     main([*argv, "--eval-episodes", "1", "--threshold=-1e9", "--stop-at-threshold", "--workers", "1", "--out", str(tmp_path)])
     with open(tmp_path / "runs" / "td3_seed0.csv") as f:
         assert [int(r["timesteps"]) for r in csv.DictReader(f)] == [100]
+
+
+class Interrupted(Exception):
+    pass
+
+
+def interrupt_after(monkeypatch: pytest.MonkeyPatch, step: int) -> None:
+    """Stop the next run right after its evaluation (and checkpoint) at ``step``, as a killed process would."""
+    on_step = protocol.PeriodicEval._on_step
+
+    def stop(self: protocol.PeriodicEval) -> bool:
+        go_on = on_step(self)
+        if self.num_timesteps >= step:
+            raise Interrupted
+        return go_on
+
+    monkeypatch.setattr(protocol.PeriodicEval, "_on_step", stop)
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+TINY_DVPMC = {"learning_starts": 50, "population_size": 16, "n_elites": 4, "n_iterations": 1, "model_gradient_steps": 5}
+
+
+@pytest.mark.parametrize(("row", "kwargs"), [("td3", {"learning_starts": 50}), ("dvpmc", TINY_DVPMC)])
+def test_an_interrupted_resumable_run_goes_on_from_its_last_checkpoint(row, kwargs, tmp_path, monkeypatch):
+    def config(command: str) -> protocol.RunConfig:
+        return protocol.RunConfig(row, 0, "Pendulum-v1", 300, 100, 1, str(tmp_path), kwargs, command={"argv": [command]},
+                                  resumable=True)  # fmt: skip
+
+    folder = tmp_path / "runs"
+    interrupt_after(monkeypatch, 200)
+    with pytest.raises(Interrupted):
+        protocol.run_one(config("first"))
+    monkeypatch.undo()
+    point = json.loads((folder / f"{row}_seed0_resume.json").read_text())
+    assert point["timesteps"] == 200 and point["command"] == {"argv": ["first"]}
+    # Only the last checkpoint is kept: the one at 100 was deleted when the one at 200 was complete.
+    assert sorted(p.name for p in folder.glob(f"{row}_seed0_resume_*")) == [
+        f"{row}_seed0_resume_200.zip",
+        f"{row}_seed0_resume_200_buffer.pkl",
+    ]
+    before = read_csv(folder / f"{row}_seed0.csv.partial")
+    assert [int(r["timesteps"]) for r in before] == [100, 200]
+    assert float(before[1]["train_wall_s"]) == pytest.approx(point["train_wall_s"], rel=0.5)
+    runs.append_row(str(folder / f"{row}_seed0.csv"), {**before[1], "timesteps": 250})  # written after the checkpoint
+    (folder / f"{row}_seed0.claim").unlink()  # its process died
+
+    loaded: dict[str, int] = {}
+    load_point = protocol.resume.load_point
+
+    def spy(*args: Any) -> Any:
+        model = load_point(*args)
+        loaded.update(timesteps=model.num_timesteps, stored=model.replay_buffer.size())
+        return model
+
+    monkeypatch.setattr(protocol.resume, "load_point", spy)
+    assert protocol.run_one(config("second")) == (str(folder / f"{row}_seed0.csv"), True)
+    # The agent's counters and all its replay buffer held: SB3 stores a step's transition after the
+    # step's callbacks, so the checkpoint at step 200 holds the 199 before it.
+    assert loaded == {"timesteps": 200, "stored": 199}
+    after = read_csv(folder / f"{row}_seed0.csv")
+    assert after[:2] == before and [int(r["timesteps"]) for r in after] == [100, 200, 300]
+    assert float(after[2]["train_wall_s"]) > float(after[1]["train_wall_s"])  # the clock carries on
+    info = json.loads((folder / f"{row}_seed0.json").read_text())
+    assert info["command"] == {"argv": ["first"]}
+    assert info["resumed"] == [{"timesteps": 200, "command": {"argv": ["second"]}}]
+    assert not list(folder.glob("*_resume*"))  # the run is complete: its checkpoint is gone
+
+
+def test_a_checkpoint_is_resumed_only_with_the_settings_it_was_made_with(tmp_path, monkeypatch):
+    cfg = protocol.RunConfig("td3", 0, "Pendulum-v1", 300, 100, 1, str(tmp_path), {"learning_starts": 50}, resumable=True)
+    interrupt_after(monkeypatch, 100)
+    with pytest.raises(Interrupted):
+        protocol.run_one(cfg)
+    (tmp_path / "runs" / "td3_seed0.claim").unlink()
+    other = protocol.RunConfig("td3", 0, "Pendulum-v1", 400, 100, 1, str(tmp_path), {"learning_starts": 50})
+    with pytest.raises(ValueError, match="other settings \\(budget: 300 there, 400 here\\)"):
+        protocol.run_one(other)
+    argv = ["--env", "Pendulum-v1", "--algos", "td3", "--seeds", "1", "--budget", "400", "--eval-freq", "100"]
+    with pytest.raises(SystemExit, match="budget: 300 there, 400 here"):  # the command stops before any run trains
+        main([*argv, "--eval-episodes", "1", "--workers", "1", "--out", str(tmp_path)])
+    assert (tmp_path / "runs" / "td3_seed0_resume_100.zip").exists()  # nothing is lost
+    assert [int(r["timesteps"]) for r in read_csv(tmp_path / "runs" / "td3_seed0.csv.partial")] == [100]
 
 
 def test_latency_only_times_each_row(tmp_path):

@@ -17,7 +17,9 @@ Every run (algo, seed) is a process with one torch thread; several commands may 
 folder (each run is claimed by one process). Every ``--eval-freq`` env steps the agent is evaluated on
 ``--eval-episodes`` deterministic episodes side by side; each evaluation is appended to
 ``<out>/runs/<algo>_seed<k>.csv.partial``, which loses its ``.partial`` suffix when the run is
-complete, so an interrupted benchmark resumes with the runs it has not finished. Training wall-clock
+complete, so an interrupted benchmark resumes with the runs it has not finished; those start again
+from step 0, unless ``--resumable`` kept a checkpoint of their agent and replay buffer at every
+evaluation (DVPMC, SAC and TD3 rows; :mod:`sb3_dvpmc.benchmark.resume`), from which they go on. Training wall-clock
 excludes evaluation time. Each finished run's ``<algo>_seed<k>.json`` holds its action latency and
 the command that ran it; ``command.json`` keeps the first command run on the folder. ``summary.csv``,
 ``summary.md`` (median [range] and IQM [95% bootstrap CI] over seeds) and ``learning_curve.png`` are
@@ -35,8 +37,9 @@ from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
-from sb3_dvpmc.benchmark.protocol import ALGOS, RunConfig, base_algo, hyperparams, measure_latency, run_one
+from sb3_dvpmc.benchmark.protocol import ALGOS, RESUMABLE, RunConfig, base_algo, hyperparams, measure_latency, run_one
 from sb3_dvpmc.benchmark.report import plot, summarize
+from sb3_dvpmc.benchmark.resume import check_settings, pointer_path, read_point
 from sb3_dvpmc.benchmark.runs import read_runs
 
 
@@ -82,6 +85,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--save-datasets", action="store_true", help="save each run's transitions, runs/<algo>_seed<k>_dataset.npz"
     )
+    parser.add_argument(
+        "--resumable",
+        action="store_true",
+        help="keep a checkpoint (agent, replay buffer) at every evaluation, from which an interrupted run goes on",
+    )
     parser.add_argument("--include-partial", action="store_true", help="also summarise runs still in progress (.csv.partial)")
     parser.add_argument(
         "--stop-at-threshold",
@@ -96,6 +104,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         parser.error("--seeds, --budget, --eval-freq and --eval-episodes must be >= 1")
     if args.stop_at_threshold and args.threshold is None:
         parser.error("--stop-at-threshold needs --threshold")
+    if args.resumable and not args.summarize_only:
+        others = [row for row in args.algos if row.split("-", 1)[0] in ALGOS and base_algo(row) not in RESUMABLE]
+        if others:
+            parser.error(f"--resumable supports the rows of {list(RESUMABLE)} (with a replay buffer), not {others}")
     unknown = sorted(set(args.algo_kwargs) - set(args.algos))
     if unknown:
         parser.error(f"--algo-kwargs names {unknown}, which are not in --algos {args.algos}")
@@ -127,11 +139,19 @@ def main(argv: Sequence[str] | None = None) -> None:
         command = {"argv": list(sys.argv[1:] if argv is None else argv), "args": vars(args), **machine}
         configs = [
             RunConfig(algo, seed, args.env, args.budget, args.eval_freq, args.eval_episodes, out_dir,
-                      args.algo_kwargs.get(algo, {}), args.save_models, stop_at, args.save_datasets, command)  # fmt: skip
+                      args.algo_kwargs.get(algo, {}), args.save_models, stop_at, args.save_datasets, command,
+                      args.resumable)  # fmt: skip
             for seed in range(args.seeds)  # seed-major, so every algorithm has results early
             for algo in args.algos
             if (algo, seed) not in done
         ]
+        try:  # a checkpoint this command cannot resume stops it before any run trains
+            for cfg in configs:
+                point = read_point(out_dir, cfg.algo, cfg.seed)
+                if point is not None:
+                    check_settings(point, cfg.settings(), pointer_path(out_dir, cfg.algo, cfg.seed))
+        except ValueError as error:
+            sys.exit(f"python -m sb3_dvpmc.benchmark: error: {error}")
         folder_command = os.path.join(out_dir, "command.json")
         if not os.path.exists(folder_command):  # a later command adding runs keeps the folder's first one
             with open(folder_command, "w") as f:

@@ -13,9 +13,10 @@ from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_dvpmc import zoo
-from sb3_dvpmc.benchmark import runs
+from sb3_dvpmc.benchmark import resume, runs
 
 #: Benchmark algorithms and their Zoo algorithm; the settings of each are ``hyperparams/<name>.yml``.
 ALGOS = {"dvpmc": "dvpmc", "sac": "sac", "td3": "td3", "mpcmfrl": "mpcmfrl", "mpcmfrl_ppo": "mpcmfrl"}
@@ -34,6 +35,9 @@ VARIANTS: dict[str, list[tuple[str, dict[str, Any], bool]]] = {
 }
 #: Algorithms that act by planning through a model (their matmul fraction is reported).
 PLANNED = ("dvpmc", "mpcmfrl", "mpcmfrl_ppo")
+#: Algorithms whose runs can keep a resume checkpoint (``--resumable``): SB3's off-policy
+#: algorithms, whose replay buffer SB3 saves and loads (:mod:`sb3_dvpmc.benchmark.resume`).
+RESUMABLE = ("dvpmc", "sac", "td3")
 
 
 def base_algo(row: str) -> str:
@@ -253,6 +257,8 @@ class RunConfig:
     :param save_dataset: Save the agent's stored transitions at the end (:func:`save_dataset`).
     :param command: The benchmark command that started the run (its arguments and the machine),
         kept in the run's ``.json`` so every run says how it was made, whichever command ran the others.
+    :param resumable: Keep a resume checkpoint after every evaluation (:mod:`sb3_dvpmc.benchmark.resume`);
+        rows of :data:`RESUMABLE` only. A run with a checkpoint resumes from it whether or not this is set.
     """
 
     algo: str
@@ -267,21 +273,31 @@ class RunConfig:
     stop_at: float | None = None
     save_dataset: bool = False
     command: dict[str, Any] = field(default_factory=dict)
+    resumable: bool = False
+
+    def settings(self) -> dict[str, Any]:
+        """The settings a resume checkpoint must share with the command that resumes it."""
+        return {key: getattr(self, key) for key in resume.SAME_SETTINGS}
 
 
 class PeriodicEval(BaseCallback):
     """Evaluates every row of a run every ``cfg.eval_freq`` env steps and appends the results to the run
-    files; training wall-clock excludes the evaluations.
+    files, then saves a resume checkpoint if the run keeps them; training wall-clock excludes both.
 
     :param cfg: The run.
     :param eval_env: The evaluation VecEnv, one env per episode.
+    :param resumed: The checkpoint the run resumes from (``None``: it starts at step 0); its training
+        wall-clock carries on from the checkpoint's.
     """
 
-    def __init__(self, cfg: RunConfig, eval_env: Any) -> None:
+    def __init__(self, cfg: RunConfig, eval_env: Any, resumed: resume.ResumePoint | None = None) -> None:
         super().__init__()
-        self.cfg, self.eval_env = cfg, eval_env
+        self.cfg, self.eval_env, self.resumed = cfg, eval_env, resumed
         self.goal = is_goal_env(cfg.env_id)
-        self.next_eval, self.eval_time, self.start = cfg.eval_freq, 0.0, time.perf_counter()
+        self.next_eval = cfg.eval_freq if resumed is None else resumed.timesteps + cfg.eval_freq
+        # Time not spent training (evaluations, checkpoints), and the clock that started at step 0.
+        self.eval_time = 0.0
+        self.start = time.perf_counter() - (0.0 if resumed is None else resumed.train_wall_s)
 
     def _on_step(self) -> bool:
         cfg = self.cfg
@@ -316,7 +332,21 @@ class PeriodicEval(BaseCallback):
             if i == 0:
                 first_metric = success_rate if self.goal else row["mean_return"]
         # Steps to threshold are known once the run's own row reaches it; the rest would be spent on evaluations.
-        return cfg.stop_at is None or first_metric < cfg.stop_at
+        go_on = cfg.stop_at is None or first_metric < cfg.stop_at
+        if go_on and self.num_timesteps < cfg.budget and (cfg.resumable or self.resumed is not None):
+            self._save_checkpoint()
+        return go_on
+
+    def _save_checkpoint(self) -> None:
+        cfg, t0 = self.cfg, time.perf_counter()
+        if self.resumed is None:
+            point = resume.ResumePoint(0, 0.0, cfg.settings(), cfg.command)
+        else:  # the run's own history goes on
+            point = resume.ResumePoint(**{**self.resumed.__dict__, "resumes": list(self.resumed.resumes)})
+        point.timesteps, point.train_wall_s = self.num_timesteps, t0 - self.start - self.eval_time
+        assert isinstance(self.model, OffPolicyAlgorithm), "resume checkpoints need a replay buffer"
+        resume.save_point(self.model, cfg.out_dir, cfg.algo, cfg.seed, point)
+        self.eval_time += time.perf_counter() - t0
 
 
 def run_one(cfg: RunConfig) -> tuple[str, bool]:
@@ -342,14 +372,27 @@ def run_one(cfg: RunConfig) -> tuple[str, bool]:
     eval_env = make_vec_env(cfg.env_id, n_envs=cfg.eval_episodes, seed=10_000 + cfg.seed, env_kwargs=make_kwargs)
     if model.get_vec_normalize_env() is not None:  # true returns, with the training env's observation statistics
         eval_env = VecNormalize(eval_env, training=False, norm_reward=False)
-    for path in paths:  # an interrupted run restarts from scratch
-        if os.path.exists(path + ".partial"):
-            os.remove(path + ".partial")
-    model.learn(cfg.budget, callback=[*callbacks, PeriodicEval(cfg, eval_env)])
+    point = resume.read_point(cfg.out_dir, cfg.algo, cfg.seed)
+    if point is None:
+        for path in paths:  # an interrupted run without a checkpoint restarts from scratch
+            if os.path.exists(path + ".partial"):
+                os.remove(path + ".partial")
+    else:  # it goes on from its last checkpoint, with the evaluations up to it
+        resume.check_settings(point, cfg.settings(), resume.pointer_path(cfg.out_dir, cfg.algo, cfg.seed))
+        for path in paths:
+            runs.truncate_partial(path, point.timesteps)
+        model = resume.load_point(model, point, cfg.out_dir, cfg.seed)
+        point.resumes.append({"timesteps": point.timesteps, "command": cfg.command})
+    done = 0 if point is None else point.timesteps
+    callback = [*callbacks, PeriodicEval(cfg, eval_env, point)]
+    model.learn(cfg.budget - done, callback=callback, reset_num_timesteps=point is None)
     if cfg.save_dataset:
         save_dataset(model, dataset_path(cfg.out_dir, cfg.algo, cfg.seed))
     info = {**timing(model, cfg.algo, cfg.env_id, make_kwargs=make_kwargs), "command": cfg.command}
+    if point is not None:  # the command that started the run, and each that resumed it
+        info.update(command=point.command, resumed=point.resumes)
     runs.finish(paths, claim_path, info)
+    resume.remove_point(cfg.out_dir, cfg.algo, cfg.seed)
     return paths[0], True
 
 

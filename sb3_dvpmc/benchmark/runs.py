@@ -64,6 +64,33 @@ def append_row(path: str, row: dict[str, Any]) -> None:
         writer.writerow(row)
 
 
+def truncate_partial(path: str, timesteps: int) -> None:
+    """Keep only the evaluations of ``path + ".partial"`` up to ``timesteps`` (those of a resume checkpoint).
+
+    :param path: The run file.
+    :param timesteps: The checkpoint's env steps.
+    :raises ValueError: If the file does not reach ``timesteps``: the checkpoint would go on without its evaluations.
+    """
+    partial = path + ".partial"
+    rows: list[dict[str, str]] = []
+    fields: list[str] = RUN_FIELDS
+    if os.path.exists(partial):
+        with open(partial, newline="") as f:
+            reader = csv.DictReader(f)
+            fields, rows = list(reader.fieldnames or RUN_FIELDS), list(reader)
+    kept = [row for row in rows if float(row["timesteps"]) <= timesteps]
+    if not kept or float(kept[-1]["timesteps"]) != timesteps:
+        raise ValueError(
+            f"{partial} has no evaluation at {timesteps} env steps, where the run's resume checkpoint is: "
+            "delete its runs/*_resume* files to start the run afresh."
+        )
+    with open(partial + ".tmp", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(kept)
+    os.replace(partial + ".tmp", partial)
+
+
 def finish(paths: list[str], claim_path: str, info: dict[str, Any]) -> None:
     """Complete one training run: write its information next to its first file, drop ``.partial`` and release the claim.
 
