@@ -3,6 +3,7 @@ The benchmark protocol: building each algorithm from its ``hyperparams/<algo>.ym
 one (algorithm, seed) with periodic deterministic evaluations, and timing its actions.
 """
 
+import dataclasses
 import os
 import time
 from collections.abc import Iterator, Sequence
@@ -305,11 +306,7 @@ class PeriodicEval(BaseCallback):
             return True
         self.next_eval += cfg.eval_freq
         if cfg.save_models:  # checkpoints let other acting settings be evaluated on the same agents later
-            stem = agent_stem(cfg.out_dir, cfg.algo, cfg.seed, self.num_timesteps)
-            self.model.save(stem + ".zip")
-            vec_normalize = self.model.get_vec_normalize_env()
-            if vec_normalize is not None:
-                vec_normalize.save(stem + "_vecnormalize.pkl")
+            runs.save_agent(self.model, agent_stem(cfg.out_dir, cfg.algo, cfg.seed, self.num_timesteps))
         first_metric = -float("inf")
         for i, (name, settings, deterministic) in enumerate(variants(cfg.algo)):
             t0 = time.perf_counter()
@@ -342,7 +339,7 @@ class PeriodicEval(BaseCallback):
         if self.resumed is None:
             point = resume.ResumePoint(0, 0.0, cfg.settings(), cfg.command)
         else:  # the run's own history goes on
-            point = resume.ResumePoint(**{**self.resumed.__dict__, "resumes": list(self.resumed.resumes)})
+            point = dataclasses.replace(self.resumed, resumes=list(self.resumed.resumes))
         point.timesteps, point.train_wall_s = self.num_timesteps, t0 - self.start - self.eval_time
         assert isinstance(self.model, OffPolicyAlgorithm), "resume checkpoints need a replay buffer"
         resume.save_point(self.model, cfg.out_dir, cfg.algo, cfg.seed, point)

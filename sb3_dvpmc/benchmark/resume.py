@@ -97,15 +97,12 @@ def save_point(model: OffPolicyAlgorithm, out_dir: str, row: str, seed: int, poi
     """
     previous = read_point(out_dir, row, seed)
     stem = runs.run_path(out_dir, row, seed, f"_resume_{point.timesteps}")
-    model.save(stem + ".zip")
+    normalized = runs.save_agent(model, stem)
     model.save_replay_buffer(stem + "_buffer.pkl")
-    vec_normalize = model.get_vec_normalize_env()
-    if vec_normalize is not None:
-        vec_normalize.save(stem + "_vecnormalize.pkl")
     point.files = {
         "agent": os.path.basename(stem + ".zip"),
         "buffer": os.path.basename(stem + "_buffer.pkl"),
-        "vecnormalize": os.path.basename(stem + "_vecnormalize.pkl") if vec_normalize is not None else None,
+        "vecnormalize": os.path.basename(stem + "_vecnormalize.pkl") if normalized else None,
     }
     path = pointer_path(out_dir, row, seed)
     with open(path + ".tmp", "w") as f:

@@ -91,6 +91,21 @@ def truncate_partial(path: str, timesteps: int) -> None:
     os.replace(partial + ".tmp", partial)
 
 
+def save_agent(model: Any, stem: str) -> bool:
+    """Save an agent as ``stem + ".zip"`` and, where it trains on one, its ``VecNormalize`` statistics as
+    ``stem + "_vecnormalize.pkl"``.
+
+    :param model: The agent.
+    :param stem: The path without suffix.
+    :return: Whether it has ``VecNormalize`` statistics (saved).
+    """
+    model.save(stem + ".zip")
+    vec_normalize = model.get_vec_normalize_env()
+    if vec_normalize is not None:
+        vec_normalize.save(stem + "_vecnormalize.pkl")
+    return vec_normalize is not None
+
+
 def finish(paths: list[str], claim_path: str, info: dict[str, Any]) -> None:
     """Complete one training run: write its information next to its first file, drop ``.partial`` and release the claim.
 
