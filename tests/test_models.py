@@ -82,6 +82,33 @@ def test_build_mlp_layers():
     assert net(th.zeros(7, 5)).shape == (7, 3)
 
 
+@pytest.mark.parametrize("net_arch", [[], [8], [16, 8, 4]])
+@pytest.mark.parametrize("mode", ["no_grad", "inference_mode"])
+def test_mlp_without_autograd_gives_the_layer_by_layer_results_and_leaves_its_input(net_arch, mode):
+    th.manual_seed(0)
+    net = build_mlp(5, 3, net_arch, nn.ReLU)
+    assert net.plain_relu
+    x = th.randn(64, 5)
+    kept = x.clone()
+    reference = nn.Sequential.forward(net, x)
+    with th.no_grad() if mode == "no_grad" else th.inference_mode():
+        fast = net(x)
+    assert th.equal(fast, reference)
+    assert th.equal(x, kept)
+    # With autograd the layers run as modules, so gradients flow as usual.
+    net(x).sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())
+
+
+def test_mlp_with_other_layers_runs_them_as_modules():
+    for net in (build_mlp(5, 3, [8], nn.Tanh), build_mlp(5, 3, [8], nn.ReLU, batch_norm=True)):
+        assert not net.plain_relu
+        net.eval()
+        x = th.randn(4, 5)
+        with th.no_grad():
+            assert th.equal(net(x), nn.Sequential.forward(net, x))
+
+
 def linear_system(seed: int, n: int, obs_dim: int = 4, action_dim: int = 2):
     rng = np.random.default_rng(seed)
     a_mat = np.eye(obs_dim) + 0.3 * rng.normal(size=(obs_dim, obs_dim))

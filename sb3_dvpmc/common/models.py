@@ -3,7 +3,7 @@
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch as th
@@ -12,13 +12,45 @@ from torch import nn
 from sb3_dvpmc.common.normalization import Normalizer
 
 
+class MLP(nn.Sequential):
+    """
+    A fully connected network: ``nn.Linear`` layers with activations in between (see :func:`build_mlp`).
+
+    Its layers, parameter names and outputs are those of the ``nn.Sequential`` it extends. Without
+    autograd (``torch.no_grad`` or ``torch.inference_mode``, as the planners run) a network of only
+    linear layers and ReLUs is evaluated by one loop of ``linear`` and in-place ``relu_`` calls: the
+    same products and results, without a module call per layer and a new tensor per activation,
+    which weigh on the many small products of a planning step.
+
+    :param layers: The layers, in order.
+    """
+
+    def __init__(self, *layers: nn.Module) -> None:
+        super().__init__(*layers)
+        # Linear layers alternating with ReLUs, ending with a linear layer.
+        self.plain_relu = (
+            all(type(layer) is (nn.Linear if i % 2 == 0 else nn.ReLU) for i, layer in enumerate(layers))
+            and len(layers) % 2 == 1
+        )
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        if th.is_grad_enabled() or not self.plain_relu:
+            return super().forward(x)
+        linears = cast(list[nn.Linear], list(self._modules.values())[::2])
+        x = nn.functional.linear(x, linears[0].weight, linears[0].bias)
+        for linear in linears[1:]:
+            # The output of linear is a new tensor, so the activation may overwrite it.
+            x = nn.functional.linear(x.relu_(), linear.weight, linear.bias)
+        return x
+
+
 def build_mlp(
     input_dim: int,
     output_dim: int,
     net_arch: list[int],
     activation_fn: type[nn.Module] = nn.ReLU,
     batch_norm: bool = False,
-) -> nn.Sequential:
+) -> MLP:
     """
     A fully connected network.
 
@@ -37,7 +69,7 @@ def build_mlp(
         layers.append(activation_fn())
         last = width
     layers.append(nn.Linear(last, output_dim))
-    return nn.Sequential(*layers)
+    return MLP(*layers)
 
 
 class EnsembleLinear(nn.Module):
@@ -323,6 +355,7 @@ class ValueModel(nn.Module):
         self.n_heads = int(n_heads)
         self.penalty = float(penalty)
         self.obs_normalizer = Normalizer((obs_dim,)) if normalize_input else None
+        self.net: nn.Sequential
         if self.n_heads == 1:
             self.net = build_mlp(obs_dim, 1, net_arch, activation_fn)
         else:  # all heads in one batched product per layer
