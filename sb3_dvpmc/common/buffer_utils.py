@@ -104,3 +104,43 @@ def check_n_step_buffer(
             f"algorithm's gamma is {gamma!r}: set the same gamma in both (or pass n_steps=... and no "
             "replay_buffer_class, which configures the buffer)."
         )
+
+
+def sample_action_sequences(
+    buffer: ReplayBuffer, batch_size: int, steps: int, vec_normalize_env: VecNormalize | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Sample stored start states with the actions that really followed them.
+
+    A start is drawn uniformly over the valid transitions, as ``buffer.sample()`` draws them (with
+    SB3's global NumPy generator); its sequence is the actions stored at the next ``steps``
+    positions of the same env. An action counts only while it belongs to the start's episode: no
+    episode end (termination or time limit) before it, and not past the newest transition.
+
+    :param buffer: An SB3 ``ReplayBuffer`` (or ``NStepReplayBuffer``) with Box observations.
+    :param batch_size: Number of start states.
+    :param steps: Length of every action sequence, at least 1.
+    :param vec_normalize_env: The ``VecNormalize`` wrapper of the training env, if any.
+    :return: ``obs`` ``(batch, obs_dim)`` (normalised as ``buffer.sample()`` does), ``actions``
+        ``(batch, steps, action_dim)`` (scaled to [-1, 1], as stored) and ``valid`` ``(batch, steps)``,
+        ``True`` where the action belongs to the start's episode (always at step 0).
+    """
+    size = buffer.buffer_size
+    if buffer.full:
+        # Position ``pos`` holds the oldest transition; with optimize_memory_usage its observation is gone.
+        first = 1 if buffer.optimize_memory_usage else 0
+        starts = (np.random.randint(first, size, size=batch_size) + buffer.pos) % size
+    else:
+        starts = np.random.randint(0, buffer.pos, size=batch_size)
+    env_indices = np.random.randint(0, buffer.n_envs, size=batch_size)
+    newer = (buffer.pos - 1 - starts) % size  # stored positions after the start
+    positions = (starts[:, None] + np.arange(steps)[None, :]) % size
+    actions = buffer.actions[positions, env_indices[:, None]].astype(np.float32)
+    ended = buffer.dones[positions, env_indices[:, None]] > 0
+    # Step j is valid when no episode ended at steps 0..j-1 and position start + j is stored.
+    ended_before = np.cumsum(ended, axis=1) - ended
+    valid = (ended_before == 0) & (np.arange(steps)[None, :] <= newer[:, None])
+    obs = buffer.observations[starts, env_indices].astype(np.float32)
+    if vec_normalize_env is not None:
+        obs = np.asarray(vec_normalize_env.normalize_obs(obs), dtype=np.float32)
+    return obs.reshape(batch_size, -1), actions.reshape(batch_size, steps, -1), valid

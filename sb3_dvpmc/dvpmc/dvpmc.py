@@ -20,7 +20,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
-from sb3_dvpmc.common.buffer_utils import check_n_step_buffer
+from sb3_dvpmc.common.buffer_utils import check_n_step_buffer, sample_action_sequences
 from sb3_dvpmc.common.ensemble import check_ensemble_settings
 from sb3_dvpmc.common.goals import GoalReward, check_goal_env, check_goal_spaces, flatten_goal_obs, is_goal_based
 from sb3_dvpmc.common.model_fitting import fit_transition_models, validation_split
@@ -132,6 +132,22 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         https://arxiv.org/abs/1803.00101, with the prior in place of the actor). Needs the
         prior (``prior_fraction > 0``), which stands in for the planner in imagination, and
         ``objective="reward_value"``; TD(0) until the prior is first fitted; Box observations only.
+    :param value_rollout_steps: Imagined steps k of model rollouts that feed the value learner, at
+        least 0 (default 0: the value learns from real transitions only). With k > 0 every TD update
+        also draws :math:`\\lceil` ``batch_size`` / k :math:`\\rceil` stored states (so about as many
+        imagined transitions as real ones) with the k actions that really followed them, adds
+        Gaussian noise of standard deviation ``value_rollout_noise`` to those actions, rolls them
+        through the fitted models, and regresses the value of every imagined state
+        :math:`\\hat s_t` on :math:`\\hat r_t + \\gamma (1 - \\hat p_{t+1}) V_{target}(\\hat s_{t+1})`,
+        weighted by the predicted probability of still being alive at :math:`\\hat s_t` (and cut where
+        the real episode ended). The value is then trained on states near the data that the
+        planner's perturbed sequences reach, including those that the termination model says lead
+        to falls, in the manner of the model rollouts of MBPO (Janner et al., "When to Trust Your
+        Model: Model-Based Policy Optimization", NeurIPS 2019, https://arxiv.org/abs/1906.08253,
+        Algorithm 2), with the executed planner actions in place of the actor. Needs
+        ``objective="reward_value"``; Box observations only.
+    :param value_rollout_noise: Standard deviation of that action noise, in units of the normalised
+        action range ``[-1, 1]``, at least 0 (default 0.25, CEM's initial standard deviation).
     :param planner: Planner name: ``"cem"`` (the paper's), ``"mppi"``, ``"icem"`` or ``"random"`` (random shooting; see
         :mod:`sb3_dvpmc.common.planners` and ``docs/dvpmc.md``).
     :param objective: Trajectory score, ``"reward_value"`` (default), ``"value"`` (the paper's) or
@@ -223,6 +239,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         n_values: int = 1,
         value_penalty: float = 0.0,
         value_expansion: int = 0,
+        value_rollout_steps: int = 0,
+        value_rollout_noise: float = 0.25,
         planner: str = "cem",
         objective: str = "reward_value",
         horizon: int = 10,
@@ -266,6 +284,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             n_values=n_values,
             value_penalty=value_penalty,
             value_expansion=value_expansion,
+            value_rollout_steps=value_rollout_steps,
+            value_rollout_noise=value_rollout_noise,
         )
         acting = dict(
             planner=planner,
@@ -311,11 +331,12 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             check_n_step_buffer(n_steps, gamma, env.observation_space, replay_buffer_class, replay_buffer_kwargs)
             if is_goal_based(env.observation_space, replay_buffer_class):
                 check_goal_env(env)
-                if value_expansion:
-                    raise ValueError(
-                        "DVPMC's value_expansion is supported for Box observations only, not on goal-based "
-                        "tasks (HerReplayBuffer relabels goals that an imagined rollout would not)."
-                    )
+                for name, setting in (("value_expansion", value_expansion), ("value_rollout_steps", value_rollout_steps)):
+                    if setting:
+                        raise ValueError(
+                            f"DVPMC's {name} is supported for Box observations only, not on goal-based "
+                            "tasks (HerReplayBuffer relabels goals that an imagined rollout would not)."
+                        )
                 if reward_fn is not None:
                     raise ValueError(
                         "DVPMC on a goal-based task takes its rewards from the env's compute_reward; "
@@ -365,6 +386,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         self.n_values = int(n_values)
         self.value_penalty = float(value_penalty)
         self.value_expansion = int(value_expansion)
+        self.value_rollout_steps = int(value_rollout_steps)
+        self.value_rollout_noise = float(value_rollout_noise)
 
         self._last_model_fit_step = -1
         self._episodes_since_model_fit = 0
@@ -416,6 +439,17 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
                 f"it sums predicted rewards and ends with the value: it needs objective='reward_value', "
                 f"not {params['objective']!r}",
             )
+        if not is_int(params["value_rollout_steps"]) or params["value_rollout_steps"] < 0:
+            raise bad("value_rollout_steps", "it must be an integer >= 0 (0: the value learns from real transitions only)")
+        if params["value_rollout_steps"] > 0 and params["objective"] != "reward_value":
+            raise bad(
+                "value_rollout_steps",
+                f"its targets add predicted rewards to the value: it needs objective='reward_value', "
+                f"not {params['objective']!r}",
+            )
+        noise = params["value_rollout_noise"]
+        if not (isinstance(noise, (int, float)) and not isinstance(noise, bool) and np.isfinite(noise) and noise >= 0.0):
+            raise bad("value_rollout_noise", "it must be a finite number >= 0")
         try:
             check_value_ensemble(params["n_values"], params["value_penalty"])
         except ValueError as error:
@@ -660,6 +694,37 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         assert imagined.scores is not None
         return imagined.scores[:, 0]
 
+    def _imagined_value_loss(self, batch_size: int) -> th.Tensor:
+        """The value loss on ``value_rollout_steps`` imagined steps from about ``batch_size / steps``
+        stored states (see ``value_rollout_steps``): the survival-weighted mean squared TD(0) error of
+        every head."""
+        assert self.replay_buffer is not None
+        policy, steps = self.policy, self.value_rollout_steps
+        batch_size = -(-batch_size // steps)  # ceil: about batch_size imagined transitions in all
+        obs_np, actions_np, valid_np = sample_action_sequences(self.replay_buffer, batch_size, steps, self._vec_normalize_env)
+        obs, actions = th.as_tensor(obs_np, device=self.device), th.as_tensor(actions_np, device=self.device)
+        valid = th.as_tensor(valid_np, device=self.device, dtype=th.float32)
+        with th.no_grad():
+            actions = (actions + self.value_rollout_noise * th.randn_like(actions)).clamp(-1.0, 1.0)
+            rollout = policy.make_rollout(value_fn=policy.value_target)
+            imagined = rollout(obs, actions=actions.unsqueeze(1), score=False, particles=False, keep_states=True)
+            assert imagined.states is not None and rollout.reward_fn is not None
+            states = imagined.states[:, 0]  # (batch, steps + 1, obs_dim)
+            # All imagined transitions of all starts in one call of each model.
+            here, after = states[:, :-1].reshape(batch_size * steps, -1), states[:, 1:].reshape(batch_size * steps, -1)
+            flat_actions = actions.reshape(batch_size * steps, -1)
+            rewards = rollout.reward_fn(here, flat_actions, after).reshape(batch_size, steps)
+            ends = th.zeros_like(rewards)
+            if rollout.termination_fn is not None:
+                ends = rollout.termination_fn(here, flat_actions, after).float().clamp(0.0, 1.0).reshape(batch_size, steps)
+            target = rewards + self.gamma * (1.0 - ends) * policy.value_target(after).reshape(batch_size, steps)
+            # The probability of being alive at step t: the product of (1 - p) over the steps before it.
+            alive = th.cumprod(th.cat([th.ones_like(ends[:, :1]), 1.0 - ends[:, :-1]], dim=1), dim=1)
+            weights = (valid * alive).flatten()
+        heads = policy.value.heads(here)
+        errors = (heads - target.flatten()) ** 2
+        return (errors * weights).sum(dim=-1).mean() / weights.sum().clamp(min=1e-8)
+
     def _skip_update(self, what: str) -> None:
         self._n_skipped_updates += 1
         if self._n_skipped_updates == 1:
@@ -673,7 +738,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         with :math:`d` the ``terminated`` flag only, so time-limit truncations bootstrap. With n-step
         returns (``n_steps > 1``) :math:`r` is the discounted sum and :math:`\\gamma` the buffer's
         per-sample :math:`\\gamma^k`; with ``value_expansion`` the bootstrap goes through the
-        models (:meth:`_bootstrap`).
+        models (:meth:`_bootstrap`); with ``value_rollout_steps`` each update adds the loss on
+        imagined transitions (:meth:`_imagined_value_loss`).
         """
         assert self.replay_buffer is not None
         if self._model_fit_due():
@@ -686,6 +752,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         self._update_learning_rate(self.policy.optimizer)
         value, value_target = self.policy.value, self.policy.value_target
         losses: list[float] = []
+        imagined_losses: list[float] = []
         spreads: list[float] = []
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
@@ -701,6 +768,10 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
                 target = data.rewards.flatten() + (1.0 - data.dones.flatten()) * discounts * self._bootstrap(next_obs)
             heads = value.heads(obs)
             loss = F.mse_loss(heads, target.expand_as(heads))
+            if self.value_rollout_steps:
+                imagined_loss = self._imagined_value_loss(batch_size)
+                loss = loss + imagined_loss
+                imagined_losses.append(imagined_loss.item())
             if not th.isfinite(loss):
                 self._skip_update("value")
                 continue
@@ -716,6 +787,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         if losses:
             self.logger.record("train/value_loss", float(np.mean(losses)))
+        if imagined_losses:
+            self.logger.record("train/imagined_value_loss", float(np.mean(imagined_losses)))
         if spreads:
             self.logger.record("train/value_head_std", float(np.mean(spreads)))
 
