@@ -82,6 +82,11 @@ def test_value_expansion_on_goal_based_tasks_is_rejected():
         )
 
 
+def test_value_rollouts_on_goal_based_tasks_are_rejected():
+    with pytest.raises(ValueError, match=r"value_rollout_steps is supported for Box observations only"):
+        DVPMC("MultiInputPolicy", PointGoalEnv(), replay_buffer_class=HerReplayBuffer, value_rollout_steps=3)
+
+
 def test_n_step_buffer_with_another_gamma_is_rejected():
     # The buffer's returns would be discounted with 0.99, the bootstrap with 0.9.
     with pytest.raises(ValueError, match=r"gamma=0\.99.*algorithm's gamma is 0\.9"):
@@ -125,6 +130,13 @@ def test_n_step_buffer_with_another_gamma_is_rejected():
         ({"value_expansion": 2.0, "prior_fraction": 0.25}, r"value_expansion=2\.0: it must be an integer"),
         ({"value_expansion": 3}, r"value_expansion=3: it needs the policy prior.*prior_fraction > 0"),
         ({"value_expansion": 3, "prior_fraction": 0.25, "objective": "value"}, r"value_expansion=3.*objective='reward_value'"),
+        ({"value_rollout_steps": -1}, r"value_rollout_steps=-1: it must be an integer >= 0"),
+        ({"value_rollout_steps": 5.0}, r"value_rollout_steps=5\.0: it must be an integer"),
+        ({"value_rollout_steps": 5, "objective": "value"}, r"value_rollout_steps=5.*objective='reward_value'"),
+        ({"value_rollout_steps": 5, "objective": "reward"}, r"value_rollout_steps=5.*not 'reward'"),
+        ({"value_rollout_noise": -0.1}, r"value_rollout_noise=-0\.1: it must be a finite number >= 0"),
+        ({"value_rollout_noise": float("nan")}, r"value_rollout_noise=nan"),
+        ({"value_rollout_noise": True}, r"value_rollout_noise=True"),
     ],
 )
 def test_invalid_hyperparameters_are_rejected(kwargs, match):

@@ -5,9 +5,11 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import Logger
 
 from sb3_dvpmc import DVPMC
+from sb3_dvpmc.common.buffer_utils import sample_action_sequences
 
 GAMMA = 0.8
 A, B, C = 0, 1, 2
@@ -322,3 +324,123 @@ def test_value_expansion_travels_with_save_and_load(tmp_path):
     obs = th.as_tensor(np.eye(3, dtype=np.float32))
     with th.no_grad():
         th.testing.assert_close(loaded._bootstrap(obs), model._bootstrap(obs))
+
+
+# --------------------------------------------------------------------------- value rollouts
+
+
+def test_action_sequences_follow_the_stored_episodes():
+    size, steps = 7, 3
+    # SB3 splits buffer_size over the envs: 7 positions of 2 envs.
+    buffer = ReplayBuffer(2 * size, spaces.Box(-100, 100, (1,)), spaces.Box(-1, 1, (1,)), n_envs=2)
+    assert buffer.buffer_size == size
+    # obs and action name the env and the position; env 0 ends an episode at position 2, env 1 at 4.
+    for pos in range(5):
+        obs = np.array([[pos], [10 + pos]], dtype=np.float32)
+        dones = np.array([pos == 2, pos == 4])
+        buffer.add(obs, obs + 1, obs / 100, np.zeros(2), dones, [{}, {}])
+
+    def expected_valid(start: int, env: int, newest: int, ends: set) -> list:
+        valid, alive = [], True
+        for j in range(steps):
+            position = (start + j) % size
+            offset = (newest - start) % size
+            valid.append(alive and j <= offset)
+            alive = alive and position not in ends
+        return valid
+
+    np.random.seed(0)
+    obs, actions, valid = sample_action_sequences(buffer, 300, steps)
+    assert obs.shape == (300, 1) and actions.shape == (300, steps, 1) and valid.shape == (300, steps)
+    env = (obs[:, 0] >= 10).astype(int)
+    start = (obs[:, 0] - 10 * env).astype(int)
+    assert set(start) == set(range(5))  # only stored positions start
+    for i in range(300):
+        ends = {2} if env[i] == 0 else {4}
+        assert valid[i].tolist() == expected_valid(start[i], env[i], newest=4, ends=ends)
+        for j in np.flatnonzero(valid[i]):
+            assert actions[i, j, 0] == pytest.approx((10 * env[i] + start[i] + j) / 100)
+
+    # Wrapped: 9 adds into 7 positions, the newest at position 1, the oldest at 2; no episode ends.
+    for pos in range(5, 9):
+        obs_now = np.array([[pos], [10 + pos]], dtype=np.float32)
+        buffer.add(obs_now, obs_now + 1, obs_now / 100, np.zeros(2), np.array([False, False]), [{}, {}])
+    buffer.dones[:] = 0
+    obs, actions, valid = sample_action_sequences(buffer, 300, steps)
+    env = (obs[:, 0] >= 10).astype(int)
+    index = (obs[:, 0] - 10 * env).astype(int)  # the add that wrote the start
+    for i in range(300):
+        # Steps count while they stay within the stored adds: add index + j <= 8.
+        assert valid[i].tolist() == [index[i] + j <= 8 for j in range(steps)]
+        for j in np.flatnonzero(valid[i]):
+            assert actions[i, j, 0] == pytest.approx((10 * env[i] + index[i] + j) / 100)
+
+
+def imagined_value_loss(
+    model: DVPMC, obs: np.ndarray, actions: np.ndarray, valid: np.ndarray, v: float, v_target: float
+) -> float:
+    """By hand: every start's stored actions through the fitted models, each imagined state's target
+    r + gamma (1 - p') v_target, weighted by the survival to that state and the valid mask."""
+    policy = model.policy
+    total, weight_sum = 0.0, 0.0
+    with th.no_grad():
+        for i in range(len(obs)):
+            state, alive = th.as_tensor(obs[i : i + 1]), 1.0
+            for j in range(actions.shape[1]):
+                action = th.as_tensor(actions[i : i + 1, j])
+                next_state = policy.dynamics(state, action)
+                reward = policy.reward_model(state, action, next_state).item()
+                p = policy.termination_model(next_state).item() if policy.termination_seen else 0.0
+                weight = alive * float(valid[i, j])
+                total += weight * (v - (reward + GAMMA * (1.0 - p) * v_target)) ** 2
+                weight_sum += weight
+                alive *= 1.0 - p
+                state = next_state
+    return total / weight_sum
+
+
+def test_imagined_value_loss_matches_the_rollout_by_hand():
+    model = make_model(value_rollout_steps=2, value_rollout_noise=0.0, model_gradient_steps=50)
+    fill(model, TRANSITIONS, copies=4)
+    model.fit_models()
+    assert model.policy.termination_seen
+    constant_value_model(model, v=0.5, v_target=10.0)
+    np.random.seed(3)
+    obs, actions, valid = sample_action_sequences(model.replay_buffer, 4, 2)  # ceil(8 / 2) starts
+    expected = imagined_value_loss(model, obs, actions, valid, v=0.5, v_target=10.0)
+    np.random.seed(3)
+    assert model._imagined_value_loss(8).item() == pytest.approx(expected, rel=1e-4)
+    # Not a loss that ignored the predicted terminations (B -> C terminates).
+    model.policy.termination_seen.fill_(False)
+    np.random.seed(3)
+    assert abs(model._imagined_value_loss(8).item() - expected) > 1e-2
+
+
+def test_value_rollouts_add_their_loss_to_the_td_update():
+    base = make_model(learning_rate=1e-3)
+    rolled = make_model(learning_rate=1e-3, value_rollout_steps=3)
+    for model in (base, rolled):
+        fill(model, TRANSITIONS, copies=4)
+        model.fit_models()
+    rolled.policy.load_state_dict(base.policy.state_dict())
+    for model in (base, rolled):
+        np.random.seed(5)
+        th.manual_seed(5)
+        model.train(gradient_steps=1, batch_size=8)
+    logged = rolled.logger.name_to_value
+    # The real minibatch is the same, and its loss is logged alone.
+    assert logged["train/value_loss"] == pytest.approx(base.logger.name_to_value["train/value_loss"])
+    assert logged["train/imagined_value_loss"] > 0.0
+    assert "train/imagined_value_loss" not in base.logger.name_to_value
+    # The update's gradient is that of the real loss plus the imagined loss.
+    base_grads = [p.grad for p in base.policy.value.parameters()]
+    rolled_grads = [p.grad for p in rolled.policy.value.parameters()]
+    assert all(g is not None for g in base_grads + rolled_grads)
+    assert max((a - b).abs().max().item() for a, b in zip(rolled_grads, base_grads, strict=True)) > 1e-3
+
+
+def test_value_rollouts_travel_with_save_and_load(tmp_path):
+    model = make_model(value_rollout_steps=4, value_rollout_noise=0.1)
+    model.save(tmp_path / "rollouts.zip")
+    loaded = DVPMC.load(tmp_path / "rollouts.zip", env=ChainEnv())
+    assert (loaded.value_rollout_steps, loaded.value_rollout_noise) == (4, 0.1)

@@ -768,18 +768,18 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
                 target = data.rewards.flatten() + (1.0 - data.dones.flatten()) * discounts * self._bootstrap(next_obs)
             heads = value.heads(obs)
             loss = F.mse_loss(heads, target.expand_as(heads))
-            if self.value_rollout_steps:
-                imagined_loss = self._imagined_value_loss(batch_size)
-                loss = loss + imagined_loss
-                imagined_losses.append(imagined_loss.item())
-            if not th.isfinite(loss):
+            imagined_loss = self._imagined_value_loss(batch_size) if self.value_rollout_steps else None
+            total = loss if imagined_loss is None else loss + imagined_loss
+            if not th.isfinite(total):
                 self._skip_update("value")
                 continue
             self.policy.optimizer.zero_grad()
-            loss.backward()
+            total.backward()
             self.policy.optimizer.step()
             polyak_update(value.parameters(), value_target.parameters(), self.tau)
             losses.append(loss.item())
+            if imagined_loss is not None:
+                imagined_losses.append(imagined_loss.item())
             if value.n_heads > 1:
                 spreads.append(heads.detach().std(dim=0, correction=0).mean().item())
         self.policy.set_training_mode(False)
