@@ -23,6 +23,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_dvpmc.common.models import DynamicsFn, DynamicsModel, PredictiveModel, build_ensemble_mlp
+from sb3_dvpmc.common.utils import is_finite_number
 
 #: Propagation schemes of :meth:`ProbabilisticEnsemble.make_propagator`.
 PROPAGATIONS = ("ts1", "tsinf", "mean")
@@ -76,8 +77,7 @@ def check_ensemble_settings(dynamics_model: str, ensemble_kwargs: dict[str, Any]
             f"Invalid ensemble_kwargs propagation={settings['propagation']!r}: supported propagations are {list(PROPAGATIONS)}"
         )
     penalty = settings["uncertainty_penalty"]
-    is_number = isinstance(penalty, (int, float, np.integer, np.floating)) and not isinstance(penalty, bool)
-    if not is_number or not math.isfinite(penalty) or penalty < 0:
+    if not is_finite_number(penalty) or penalty < 0:
         raise ValueError(f"Invalid ensemble_kwargs uncertainty_penalty={penalty!r}: it must be a finite number >= 0")
     settings["uncertainty_penalty"] = float(penalty)
     return settings

@@ -10,6 +10,7 @@ import torch as th
 from torch import nn
 
 from sb3_dvpmc.common.normalization import Normalizer
+from sb3_dvpmc.common.utils import is_finite_number
 
 
 class MLP(nn.Sequential):
@@ -385,8 +386,7 @@ def check_value_ensemble(n_heads: Any, penalty: Any) -> None:
     """Refuse value-ensemble settings that are not supported, naming what is."""
     if not (isinstance(n_heads, (int, np.integer)) and not isinstance(n_heads, bool) and n_heads >= 1):
         raise ValueError(f"n_values={n_heads!r}: it must be an integer >= 1 (1: a single value network)")
-    is_number = isinstance(penalty, (int, float, np.floating)) and not isinstance(penalty, bool)
-    if not is_number or not math.isfinite(penalty) or penalty < 0:
+    if not is_finite_number(penalty) or penalty < 0:
         raise ValueError(f"value_penalty={penalty!r}: it must be a finite number >= 0")
     if penalty > 0 and n_heads == 1:
         raise ValueError(

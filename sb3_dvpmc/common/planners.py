@@ -15,10 +15,12 @@ import dataclasses
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from numbers import Integral, Real
+from numbers import Integral
 from typing import Any, ClassVar
 
 import torch as th
+
+from sb3_dvpmc.common.utils import is_finite_number
 
 #: ``score_fn(obs, actions) -> scores`` with ``obs`` of shape ``(n_envs, obs_dim)`` (the model frame),
 #: ``actions`` in ``[-1, 1]`` of shape ``(n_envs, population, horizon, action_dim)`` and scores ``(n_envs, population)``.
@@ -33,10 +35,6 @@ def _is_int(value: Any) -> bool:
     return isinstance(value, Integral) and not isinstance(value, bool)
 
 
-def _is_real(value: Any) -> bool:
-    return isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
-
-
 def _bad(name: str, value: Any, requirement: str) -> ValueError:
     # "name=value: requirement", so that callers can prefix their own context.
     return ValueError(f"{name}={value!r}: {requirement}")
@@ -49,11 +47,11 @@ def _check_int(name: str, value: Any, low: int = 1) -> None:
 
 def _check_gaussian(smoothing: Any, init_std: Any, min_std: Any) -> None:
     # The sampling distribution's settings CEM and iCEM share.
-    if not _is_real(smoothing) or not 0.0 <= smoothing < 1.0:
+    if not is_finite_number(smoothing) or not 0.0 <= smoothing < 1.0:
         raise _bad("smoothing", smoothing, "it must be in [0, 1)")
-    if not _is_real(init_std) or init_std <= 0.0:
+    if not is_finite_number(init_std) or init_std <= 0.0:
         raise _bad("init_std", init_std, "it must be a finite number > 0")
-    if not _is_real(min_std) or not 0.0 <= min_std <= init_std:
+    if not is_finite_number(min_std) or not 0.0 <= min_std <= init_std:
         raise _bad("min_std", min_std, f"it must be in [0, init_std={init_std}]")
 
 
@@ -177,26 +175,26 @@ class MPPISettings(PlannerSettings):
         super().__post_init__()
         _check_int("population_size", self.population_size)
         _check_int("n_iterations", self.n_iterations)
-        if not _is_real(self.temperature) or self.temperature <= 0.0:
+        if not is_finite_number(self.temperature) or self.temperature <= 0.0:
             raise _bad("temperature", self.temperature, "it must be a finite number > 0")
         stds = self.stds()
-        if not stds or not all(_is_real(std) and std > 0.0 for std in stds):
+        if not stds or not all(is_finite_number(std) and std > 0.0 for std in stds):
             requirement = "it must be a finite number > 0 or a list of such numbers, one per action dimension"
             raise _bad("noise_std", self.noise_std, requirement)
-        if not _is_real(self.noise_std):  # a list from a yml file or JSON: stored as a tuple, hashable and frozen
+        if not is_finite_number(self.noise_std):  # a list from a yml file or JSON: stored as a tuple, hashable and frozen
             object.__setattr__(self, "noise_std", tuple(float(std) for std in stds))
-        if not _is_real(self.smoothing) or not 0.0 <= self.smoothing < 1.0:
+        if not is_finite_number(self.smoothing) or not 0.0 <= self.smoothing < 1.0:
             raise _bad("smoothing", self.smoothing, "it must be in [0, 1)")
 
     def stds(self) -> list[Any]:
-        if _is_real(self.noise_std):
+        if is_finite_number(self.noise_std):
             return [self.noise_std]
         if isinstance(self.noise_std, Sequence) and not isinstance(self.noise_std, (str, bytes)):
             return list(self.noise_std)
         return []
 
     def check_action_dim(self, action_dim: int) -> None:
-        if not _is_real(self.noise_std) and len(self.stds()) != action_dim:
+        if not is_finite_number(self.noise_std) and len(self.stds()) != action_dim:
             raise _bad("noise_std", list(self.stds()), f"it must be one number or a list of action_dim={action_dim} numbers")
 
     def max_proposals(self) -> int:
@@ -222,11 +220,11 @@ class ICEMSettings(CEMSettings):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not _is_real(self.decay) or self.decay < 1.0:
+        if not is_finite_number(self.decay) or self.decay < 1.0:
             raise _bad("decay", self.decay, "it must be a finite number >= 1")
-        if not _is_real(self.keep_elites) or not 0.0 <= self.keep_elites <= 1.0:
+        if not is_finite_number(self.keep_elites) or not 0.0 <= self.keep_elites <= 1.0:
             raise _bad("keep_elites", self.keep_elites, "it must be in [0, 1]")
-        if not _is_real(self.noise_beta) or self.noise_beta < 0.0:
+        if not is_finite_number(self.noise_beta) or self.noise_beta < 0.0:
             raise _bad("noise_beta", self.noise_beta, "it must be a finite number >= 0")
 
     @property

@@ -1,11 +1,18 @@
 """Small helpers shared by the algorithms."""
 
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
+from numbers import Real
 from typing import Any
 
 import torch as th
 from torch import nn
+
+
+def is_finite_number(value: Any) -> bool:
+    """A finite real number (Python or NumPy), not a bool: the check of every numeric setting."""
+    return isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def check_finite_weights(module: nn.Module) -> None:

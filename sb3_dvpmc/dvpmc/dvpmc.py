@@ -34,6 +34,7 @@ from sb3_dvpmc.common.utils import (
     check_finite_weights,
     check_not_in_policy_kwargs,
     check_num_threads,
+    is_finite_number,
     torch_threads,
 )
 from sb3_dvpmc.dvpmc.policies import DVPMCPolicy, MlpPolicy, MultiInputPolicy, PlannerState
@@ -429,26 +430,18 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             raise bad("prior_objective", f"supported objectives are {list(PRIOR_OBJECTIVES)}")
         if not is_int(params["n_steps"]) or params["n_steps"] < 1:
             raise bad("n_steps", "it must be an integer >= 1 (1: TD(0) targets)")
-        if not is_int(params["value_expansion"]) or params["value_expansion"] < 0:
-            raise bad("value_expansion", "it must be an integer >= 0 (0: no expansion)")
+        # Both imagine steps through the models whose predicted rewards end with the value.
+        for name, off in (("value_expansion", "no expansion"), ("value_rollout_steps", "real transitions only")):
+            if not is_int(params[name]) or params[name] < 0:
+                raise bad(name, f"it must be an integer >= 0 (0: {off})")
+            if params[name] > 0 and params["objective"] != "reward_value":
+                raise bad(
+                    name,
+                    f"it adds predicted rewards to the value: it needs objective='reward_value', not {params['objective']!r}",
+                )
         if params["value_expansion"] > 0 and params["prior_fraction"] == 0:
             raise bad("value_expansion", "it needs the policy prior, whose actions it imagines: set prior_fraction > 0")
-        if params["value_expansion"] > 0 and params["objective"] != "reward_value":
-            raise bad(
-                "value_expansion",
-                f"it sums predicted rewards and ends with the value: it needs objective='reward_value', "
-                f"not {params['objective']!r}",
-            )
-        if not is_int(params["value_rollout_steps"]) or params["value_rollout_steps"] < 0:
-            raise bad("value_rollout_steps", "it must be an integer >= 0 (0: the value learns from real transitions only)")
-        if params["value_rollout_steps"] > 0 and params["objective"] != "reward_value":
-            raise bad(
-                "value_rollout_steps",
-                f"its targets add predicted rewards to the value: it needs objective='reward_value', "
-                f"not {params['objective']!r}",
-            )
-        noise = params["value_rollout_noise"]
-        if not (isinstance(noise, (int, float)) and not isinstance(noise, bool) and np.isfinite(noise) and noise >= 0.0):
+        if not is_finite_number(params["value_rollout_noise"]) or params["value_rollout_noise"] < 0:
             raise bad("value_rollout_noise", "it must be a finite number >= 0")
         try:
             check_value_ensemble(params["n_values"], params["value_penalty"])
