@@ -340,7 +340,7 @@ def test_action_sequences_follow_the_stored_episodes():
         dones = np.array([pos == 2, pos == 4])
         buffer.add(obs, obs + 1, obs / 100, np.zeros(2), dones, [{}, {}])
 
-    def expected_valid(start: int, env: int, newest: int, ends: set) -> list:
+    def expected_valid(start: int, newest: int, ends: set) -> list:
         valid, alive = [], True
         for j in range(steps):
             position = (start + j) % size
@@ -357,7 +357,7 @@ def test_action_sequences_follow_the_stored_episodes():
     assert set(start) == set(range(5))  # only stored positions start
     for i in range(300):
         ends = {2} if env[i] == 0 else {4}
-        assert valid[i].tolist() == expected_valid(start[i], env[i], newest=4, ends=ends)
+        assert valid[i].tolist() == expected_valid(start[i], newest=4, ends=ends)
         for j in np.flatnonzero(valid[i]):
             assert actions[i, j, 0] == pytest.approx((10 * env[i] + start[i] + j) / 100)
 
