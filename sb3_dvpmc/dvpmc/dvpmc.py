@@ -155,7 +155,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         the stored transitions near it instead of the average over all the planners that collected
         them (Kostrikov, Nair & Levine, "Offline Reinforcement Learning with Implicit Q-Learning",
         ICLR 2022, https://arxiv.org/abs/2110.06169); below 0.5, towards the worst. It applies to
-        the real TD targets and to those of ``value_rollout_steps``. Needs ``objective="reward_value"`` or ``"value"``.
+        the real TD targets and to those of ``value_rollout_steps``. Needs
+        ``objective="reward_value"`` or ``"value"``.
     :param planner: Planner name: ``"cem"`` (the paper's), ``"mppi"``, ``"icem"`` or ``"random"`` (random shooting; see
         :mod:`sb3_dvpmc.common.planners` and ``docs/dvpmc.md``).
     :param objective: Trajectory score, ``"reward_value"`` (default), ``"value"`` (the paper's) or
