@@ -321,6 +321,9 @@ def test_each_run_records_its_own_command_and_the_folder_keeps_its_first(tmp_pat
     assert command("runs/td3_seed1.json")["command"]["argv"] == second
     assert command("runs/td3_seed1.json")["command"]["args"]["eval_episodes"] == 2
     assert command("runs/td3_seed1.json")["act_ms_batch1"] > 0  # the latency is still there
+    # The settings it was built with, as the row's hyperparams/ entry (or the policy alone) gives them.
+    built_with = command("runs/td3_seed1.json")["hyperparams"]
+    assert built_with["policy"] == "MlpPolicy" and built_with == protocol.hyperparams("td3", "Pendulum-v1", {})[1]
 
 
 def test_evaluation_envs_get_the_rows_env_kwargs(tmp_path):
@@ -408,6 +411,8 @@ def test_an_interrupted_resumable_run_goes_on_from_its_last_checkpoint(row, kwar
     info = json.loads((folder / f"{row}_seed0.json").read_text())
     assert info["command"] == {"argv": ["first"]}
     assert info["resumed"] == [{"timesteps": 200, "command": {"argv": ["second"]}}]
+    # The settings of the start, kept by the checkpoint: the row's --algo-kwargs among them.
+    assert point["hyperparams"] == info["hyperparams"] and info["hyperparams"].items() >= kwargs.items()
     assert not list(folder.glob("*_resume*"))  # the run is complete: its checkpoint is gone
 
 

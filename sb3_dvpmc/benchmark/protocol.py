@@ -289,11 +289,18 @@ class PeriodicEval(BaseCallback):
     :param eval_env: The evaluation VecEnv, one env per episode.
     :param resumed: The checkpoint the run resumes from (``None``: it starts at step 0); its training
         wall-clock carries on from the checkpoint's.
+    :param built_with: The row's settings (Zoo format) the agent was built with, kept in its checkpoints.
     """
 
-    def __init__(self, cfg: RunConfig, eval_env: Any, resumed: resume.ResumePoint | None = None) -> None:
+    def __init__(
+        self,
+        cfg: RunConfig,
+        eval_env: Any,
+        resumed: resume.ResumePoint | None = None,
+        built_with: dict[str, Any] | None = None,
+    ) -> None:
         super().__init__()
-        self.cfg, self.eval_env, self.resumed = cfg, eval_env, resumed
+        self.cfg, self.eval_env, self.resumed, self.built_with = cfg, eval_env, resumed, built_with
         self.goal = is_goal_env(cfg.env_id)
         self.next_eval = cfg.eval_freq if resumed is None else resumed.timesteps + cfg.eval_freq
         # Time not spent training (evaluations, checkpoints), and the clock that started at step 0.
@@ -337,7 +344,7 @@ class PeriodicEval(BaseCallback):
     def _save_checkpoint(self) -> None:
         cfg, t0 = self.cfg, time.perf_counter()
         if self.resumed is None:
-            point = resume.ResumePoint(0, 0.0, cfg.settings(), cfg.command)
+            point = resume.ResumePoint(0, 0.0, cfg.settings(), cfg.command, hyperparams=self.built_with)
         else:  # the run's own history goes on
             point = dataclasses.replace(self.resumed, resumes=list(self.resumed.resumes))
         point.timesteps, point.train_wall_s = self.num_timesteps, t0 - self.start - self.eval_time
@@ -363,6 +370,8 @@ def run_one(cfg: RunConfig) -> tuple[str, bool]:
     from stable_baselines3.common.vec_env import VecNormalize
 
     model, callbacks = make_algo(cfg.algo, cfg.env_id, cfg.seed, cfg.algo_kwargs)
+    # Kept in the run's .json and checkpoints, so a run file says what it ran with after its entry changes.
+    built_with = hyperparams(cfg.algo, cfg.env_id, cfg.algo_kwargs)[1]
     if cfg.save_dataset:
         check_dataset_fits(model, cfg.budget)
     make_kwargs = env_kwargs(cfg.algo, cfg.env_id, cfg.algo_kwargs)
@@ -381,13 +390,13 @@ def run_one(cfg: RunConfig) -> tuple[str, bool]:
         model = resume.load_point(model, point, cfg.out_dir, cfg.seed)
         point.resumes.append({"timesteps": point.timesteps, "command": cfg.command})
     done = 0 if point is None else point.timesteps
-    callback = [*callbacks, PeriodicEval(cfg, eval_env, point)]
+    callback = [*callbacks, PeriodicEval(cfg, eval_env, point, built_with)]
     model.learn(cfg.budget - done, callback=callback, reset_num_timesteps=point is None)
     if cfg.save_dataset:
         save_dataset(model, dataset_path(cfg.out_dir, cfg.algo, cfg.seed))
-    info = {**timing(model, cfg.algo, cfg.env_id, make_kwargs=make_kwargs), "command": cfg.command}
-    if point is not None:  # the command that started the run, and each that resumed it
-        info.update(command=point.command, resumed=point.resumes)
+    info = {**timing(model, cfg.algo, cfg.env_id, make_kwargs=make_kwargs), "command": cfg.command, "hyperparams": built_with}
+    if point is not None:  # the command and settings that started the run, and each command that resumed it
+        info.update(command=point.command, resumed=point.resumes, hyperparams=point.hyperparams)
     runs.finish(paths, claim_path, info)
     resume.remove_point(cfg.out_dir, cfg.algo, cfg.seed)
     return paths[0], True

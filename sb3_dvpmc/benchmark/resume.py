@@ -42,6 +42,9 @@ class ResumePoint:
     :param resumes: The earlier resumes, ``{"timesteps": ..., "command": ...}`` each.
     :param files: The checkpoint's ``agent``, ``buffer`` and ``vecnormalize`` files (names in ``runs/``;
         ``vecnormalize`` is ``None`` without ``VecNormalize``).
+    :param hyperparams: The row's settings (Zoo format) the run was built with when it started; the
+        agent resumes with them whatever its ``hyperparams/`` entry says later. ``None`` in checkpoints
+        that do not record them.
     """
 
     timesteps: int
@@ -50,6 +53,7 @@ class ResumePoint:
     command: dict[str, Any]
     resumes: list[dict[str, Any]] = field(default_factory=list)
     files: dict[str, str | None] = field(default_factory=dict)
+    hyperparams: dict[str, Any] | None = None
 
 
 def pointer_path(out_dir: str, row: str, seed: int) -> str:

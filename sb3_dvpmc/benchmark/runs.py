@@ -111,7 +111,7 @@ def finish(paths: list[str], claim_path: str, info: dict[str, Any]) -> None:
 
     :param paths: The run files of one training run (one per evaluated row, its own first).
     :param claim_path: Its claim file.
-    :param info: ms per action and matmul share, and the command that ran it.
+    :param info: ms per action and matmul share, the command that ran it and the settings it was built with.
     """
     with open(paths[0][: -len(".csv")] + ".json", "w") as f:
         json.dump(info, f)
