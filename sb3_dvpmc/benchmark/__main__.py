@@ -29,6 +29,7 @@ agent of every evaluation and ``--save-datasets`` each run's transitions, for la
 """
 
 import argparse
+import importlib.metadata
 import json
 import os
 import platform
@@ -121,6 +122,30 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def machine_info() -> dict[str, Any]:
+    """
+    Where a run is made, kept in its ``.json``: the same code and seed can train another agent on
+    another processor or with other package versions (other floating-point kernels), so runs made on
+    different machines are not paired runs of one seed.
+
+    :return: The platform, the processor's model name (``platform.processor()``, or ``/proc/cpuinfo``'s
+        on Linux, where the former is empty), the CPU count, and the versions of Python and of the
+        packages a run's numbers depend on.
+    """
+    processor = platform.processor()
+    if not processor and os.path.exists("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        processor = names[0] if names else ""
+    versions: dict[str, str | None] = {"python": platform.python_version()}
+    for package in ("sb3-dvpmc", "torch", "stable-baselines3", "sb3-contrib", "gymnasium", "mujoco", "numpy"):
+        try:
+            versions[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            versions[package] = None
+    return {"machine": platform.platform(), "processor": processor, "cpu_count": os.cpu_count(), "versions": versions}
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """The benchmark command (see the module docstring).
 
@@ -135,7 +160,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if not args.summarize_only:
         done = read_runs(out_dir)
         stop_at = args.threshold if args.stop_at_threshold else None
-        machine = {"machine": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count()}
+        machine = machine_info()
         command = {"argv": list(sys.argv[1:] if argv is None else argv), "args": vars(args), **machine}
         configs = [
             RunConfig(algo, seed, args.env, args.budget, args.eval_freq, args.eval_episodes, out_dir,
