@@ -322,11 +322,10 @@ def test_each_run_records_its_own_command_and_the_folder_keeps_its_first(tmp_pat
     assert command("runs/td3_seed1.json")["command"]["argv"] == second
     assert command("runs/td3_seed1.json")["command"]["args"]["eval_episodes"] == 2
     assert command("runs/td3_seed1.json")["act_ms_batch1"] > 0  # the latency is still there
-    # Where it ran: the package versions that make its numbers, and the processor (never blank on Linux).
+    # Where it ran: the package versions that make its numbers, and the processor (its model, or at least the architecture).
     versions = command("runs/td3_seed1.json")["command"]["versions"]
     assert versions["torch"] == importlib.metadata.version("torch") and versions["gymnasium"] is not None
-    if os.path.exists("/proc/cpuinfo"):
-        assert command("command.json")["processor"]
+    assert command("command.json")["processor"]
     # The settings it was built with, as the row's hyperparams/ entry (or the policy alone) gives them.
     built_with = command("runs/td3_seed1.json")["hyperparams"]
     assert built_with["policy"] == "MlpPolicy" and built_with == protocol.hyperparams("td3", "Pendulum-v1", {})[1]

@@ -129,14 +129,15 @@ def machine_info() -> dict[str, Any]:
     different machines are not paired runs of one seed.
 
     :return: The platform, the processor's model name (``platform.processor()``, or ``/proc/cpuinfo``'s
-        on Linux, where the former is empty), the CPU count, and the versions of Python and of the
-        packages a run's numbers depend on.
+        on Linux, where the former is empty; the architecture where neither names it), the CPU count,
+        and the versions of Python and of the packages a run's numbers depend on.
     """
     processor = platform.processor()
     if not processor and os.path.exists("/proc/cpuinfo"):
         with open("/proc/cpuinfo") as f:
             names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
         processor = names[0] if names else ""
+    processor = processor or platform.machine()  # e.g. ARM's cpuinfo has no model name: the architecture at least
     versions: dict[str, str | None] = {"python": platform.python_version()}
     for package in ("sb3-dvpmc", "torch", "stable-baselines3", "sb3-contrib", "gymnasium", "mujoco", "numpy"):
         try:
