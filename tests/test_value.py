@@ -267,6 +267,63 @@ def test_one_value_head_keeps_the_single_network_layout():
     assert model.policy.value.n_heads == 1
 
 
+# --------------------------------------------------------------------------- layer normalisation
+
+
+@pytest.mark.parametrize("n_heads", [1, 3])
+def test_value_layer_norm_makes_the_value_blind_to_the_scale_of_its_first_layer(n_heads):
+    from sb3_dvpmc.common.models import ValueModel
+
+    obs = th.randn(6, 3)
+    for layer_norm in (False, True):
+        th.manual_seed(0)
+        model = ValueModel(3, [16, 16], n_heads=n_heads, layer_norm=layer_norm)
+        with th.no_grad():
+            before = model.heads(obs).clone()
+            model.net[0].weight.mul_(10.0)
+            model.net[0].bias.mul_(10.0)
+            after = model.heads(obs)
+        # normalised features are invariant to scaling the layer before them; plain ReLU features are not
+        assert th.allclose(before, after, atol=1e-4) == layer_norm
+
+
+def test_ensemble_layer_norm_normalises_each_member_with_its_own_parameters():
+    from sb3_dvpmc.common.models import EnsembleLayerNorm
+
+    norm = EnsembleLayerNorm(3, 5)
+    with th.no_grad():
+        norm.weight.copy_(th.randn(3, 1, 5))
+        norm.bias.copy_(th.randn(3, 1, 5))
+    x = 4.0 * th.randn(3, 7, 5) + 2.0
+    out = norm(x)
+    for k in range(3):
+        expected = th.nn.functional.layer_norm(x[k], (5,), norm.weight[k, 0], norm.bias[k, 0])
+        assert th.allclose(out[k], expected, atol=1e-5)
+
+
+def test_value_layer_norm_learns_the_chain_and_travels_with_save_and_load(tmp_path):
+    kwargs = {"dynamics_net_arch": [8], "reward_net_arch": [8], "termination_net_arch": [4], "value_net_arch": [64, 64]}
+    model = make_model(learning_rate=3e-3, tau=0.05, policy_kwargs={**kwargs, "value_layer_norm": True})
+    assert any(isinstance(layer, th.nn.LayerNorm) for layer in model.policy.value.net)
+    assert any(isinstance(layer, th.nn.LayerNorm) for layer in model.policy.value_target.net)
+    fill(model, TRANSITIONS, copies=20)
+    model.train(gradient_steps=2000, batch_size=32)
+    np.testing.assert_allclose(values(model), [CLOSED_FORM[A], CLOSED_FORM[B], CLOSED_FORM[C]], atol=0.25)
+    model.save(tmp_path / "layer_norm.zip")
+    loaded = DVPMC.load(tmp_path / "layer_norm.zip", env=ChainEnv())
+    assert loaded.policy.value_layer_norm
+    obs = th.as_tensor(np.eye(3, dtype=np.float32))
+    with th.no_grad():
+        assert th.equal(loaded.policy.value(obs), model.policy.value(obs))
+
+
+def test_a_network_takes_one_kind_of_normalisation():
+    from sb3_dvpmc.common.models import build_mlp
+
+    with pytest.raises(ValueError, match="batch_norm=True or layer_norm=True, not both"):
+        build_mlp(3, 1, [8], batch_norm=True, layer_norm=True)
+
+
 # --------------------------------------------------------------------------- value expansion
 
 

@@ -51,6 +51,7 @@ def build_mlp(
     net_arch: list[int],
     activation_fn: type[nn.Module] = nn.ReLU,
     batch_norm: bool = False,
+    layer_norm: bool = False,
 ) -> MLP:
     """
     A fully connected network.
@@ -60,13 +61,18 @@ def build_mlp(
     :param net_arch: Width of each hidden layer.
     :param activation_fn: Activation after each hidden layer.
     :param batch_norm: Insert ``BatchNorm1d`` before each activation (the architecture of Antonyshyn & Givigi 2024).
+    :param layer_norm: Insert ``LayerNorm`` before each activation (see :class:`ValueModel`).
     """
+    if batch_norm and layer_norm:
+        raise ValueError("A network takes batch_norm=True or layer_norm=True, not both")
     layers: list[nn.Module] = []
     last = input_dim
     for width in net_arch:
         layers.append(nn.Linear(last, width))
         if batch_norm:
             layers.append(nn.BatchNorm1d(width))
+        if layer_norm:
+            layers.append(nn.LayerNorm(width))
         layers.append(activation_fn())
         last = width
     layers.append(nn.Linear(last, output_dim))
@@ -96,8 +102,34 @@ class EnsembleLinear(nn.Module):
         return th.baddbmm(self.bias, x, self.weight)
 
 
+class EnsembleLayerNorm(nn.Module):
+    """
+    ``n_members`` independent layer normalisations: each member's features are standardised over
+    their last dimension and scaled and shifted by the member's own parameters (1 and 0 at first).
+
+    :param n_members: Number of members.
+    :param width: Size of the normalised features.
+    :param eps: Added to the variance, as in ``nn.LayerNorm``.
+    """
+
+    def __init__(self, n_members: int, width: int, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(th.ones(n_members, 1, width))
+        self.bias = nn.Parameter(th.zeros(n_members, 1, width))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        """``(n_members, batch, width) -> (n_members, batch, width)``."""
+        return th.addcmul(self.bias, nn.functional.layer_norm(x, x.shape[-1:], eps=self.eps), self.weight)
+
+
 def build_ensemble_mlp(
-    n_members: int, input_dim: int, output_dim: int, net_arch: list[int], activation_fn: type[nn.Module] = nn.ReLU
+    n_members: int,
+    input_dim: int,
+    output_dim: int,
+    net_arch: list[int],
+    activation_fn: type[nn.Module] = nn.ReLU,
+    layer_norm: bool = False,
 ) -> nn.Sequential:
     """
     ``n_members`` independent fully connected networks in one batched product per layer:
@@ -108,11 +140,15 @@ def build_ensemble_mlp(
     :param output_dim: Size of the output (a linear layer, no activation).
     :param net_arch: Width of each hidden layer.
     :param activation_fn: Activation after each hidden layer.
+    :param layer_norm: Each member's own layer normalisation before each activation.
     """
     layers: list[nn.Module] = []
     last = input_dim
     for width in net_arch:
-        layers += [EnsembleLinear(n_members, last, width), activation_fn()]
+        layers.append(EnsembleLinear(n_members, last, width))
+        if layer_norm:
+            layers.append(EnsembleLayerNorm(n_members, width))
+        layers.append(activation_fn())
         last = width
     layers.append(EnsembleLinear(n_members, last, output_dim))
     return nn.Sequential(*layers)
@@ -340,6 +376,12 @@ class ValueModel(nn.Module):
         a workspace offset of a metre.
     :param n_heads: Independent value networks, at least 1 (1: one MLP, the paper's value model).
     :param penalty: :math:`\\kappa`, at least 0; only with ``n_heads`` > 1.
+    :param layer_norm: Layer normalisation before each activation (each head its own), as in the
+        critics of Nauman et al., "Bigger, Regularized, Optimistic: scaling for compute and
+        sample-efficient continuous control", NeurIPS 2024, https://arxiv.org/abs/2405.16158 and
+        of Hansen, Su & Wang, "TD-MPC2: Scalable, Robust World Models for Continuous Control",
+        ICLR 2024, https://arxiv.org/abs/2310.16828: it bounds the features the TD targets
+        bootstrap from.
     """
 
     def __init__(
@@ -350,6 +392,7 @@ class ValueModel(nn.Module):
         normalize_input: bool = False,
         n_heads: int = 1,
         penalty: float = 0.0,
+        layer_norm: bool = False,
     ) -> None:
         super().__init__()
         check_value_ensemble(n_heads, penalty)
@@ -358,9 +401,9 @@ class ValueModel(nn.Module):
         self.obs_normalizer = Normalizer((obs_dim,)) if normalize_input else None
         self.net: nn.Sequential
         if self.n_heads == 1:
-            self.net = build_mlp(obs_dim, 1, net_arch, activation_fn)
+            self.net = build_mlp(obs_dim, 1, net_arch, activation_fn, layer_norm=layer_norm)
         else:  # all heads in one batched product per layer
-            self.net = build_ensemble_mlp(self.n_heads, obs_dim, 1, net_arch, activation_fn)
+            self.net = build_ensemble_mlp(self.n_heads, obs_dim, 1, net_arch, activation_fn, layer_norm)
 
     def heads(self, obs: th.Tensor) -> th.Tensor:
         """Value of every head for raw observations ``(batch, obs_dim)``, shape ``(n_heads, batch)``."""

@@ -206,7 +206,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         ``None`` leaves torch's setting. One thread is the default because planning runs many small
         matrix products, which lose badly to thread contention when another process shares the cores.
     :param policy_kwargs: The policy's network settings (``dynamics_net_arch``, ``value_net_arch``,
-        ``reward_net_arch``, ``termination_net_arch``, ``prior_net_arch``, ``prior_noise_std``,
+        ``value_layer_norm``, ``reward_net_arch``, ``termination_net_arch``, ``prior_net_arch``, ``prior_noise_std``,
         ``activation_fn``, ``batch_norm``, ``compile_models``, ``optimizer_class``, ``optimizer_kwargs``);
         DVPMC's own settings given there too raise a ``ValueError`` naming both places.
     :param stats_window_size: Window size for the rollout logging.

@@ -52,6 +52,8 @@ class DVPMCPolicy(BasePolicy):
     :param planner: The planner's settings (:class:`~sb3_dvpmc.common.planners.PlannerSettings`).
     :param dynamics_net_arch: Hidden layers of the predictive model.
     :param value_net_arch: Hidden layers of the value model (of each of its heads).
+    :param value_layer_norm: Layer normalisation before each activation of the value model
+        (see :class:`~sb3_dvpmc.common.models.ValueModel`); off by default.
     :param n_values: Heads of the value model (see :class:`~sb3_dvpmc.common.models.ValueModel`), 1 by default.
     :param value_penalty: :math:`\\kappa` of the value heads' lower confidence bound
         :math:`\\operatorname{mean} - \\kappa \\operatorname{std}`, used by the planner and the TD targets.
@@ -97,6 +99,7 @@ class DVPMCPolicy(BasePolicy):
         planner: PlannerSettings | None = None,
         dynamics_net_arch: list[int] | None = None,
         value_net_arch: list[int] | None = None,
+        value_layer_norm: bool = False,
         n_values: int = 1,
         value_penalty: float = 0.0,
         reward_net_arch: list[int] | None = None,
@@ -157,6 +160,7 @@ class DVPMCPolicy(BasePolicy):
         self.ensemble_kwargs = ensemble_kwargs
         self.dynamics_net_arch = list(dynamics_net_arch or [200, 200])
         self.value_net_arch = list(value_net_arch or [256, 256])
+        self.value_layer_norm = bool(value_layer_norm)
         self.reward_net_arch = list(reward_net_arch or [64, 64])
         self.termination_net_arch = list(termination_net_arch or [64, 64])
         self.prior_net_arch = list(prior_net_arch or [256, 256])
@@ -184,8 +188,8 @@ class DVPMCPolicy(BasePolicy):
         )
         self.n_values, self.value_penalty = int(n_values), float(value_penalty)
         value_args = (obs_dim, self.value_net_arch, activation_fn, self.goal_based, self.n_values, self.value_penalty)
-        self.value = ValueModel(*value_args)
-        self.value_target = ValueModel(*value_args)
+        self.value = ValueModel(*value_args, layer_norm=self.value_layer_norm)
+        self.value_target = ValueModel(*value_args, layer_norm=self.value_layer_norm)
         self.value_target.load_state_dict(self.value.state_dict())
         self.value_target.requires_grad_(False)
         self.reward_model = (
@@ -239,6 +243,7 @@ class DVPMCPolicy(BasePolicy):
                 planner=self.planner.settings,
                 dynamics_net_arch=self.dynamics_net_arch,
                 value_net_arch=self.value_net_arch,
+                value_layer_norm=self.value_layer_norm,
                 n_values=self.n_values,
                 value_penalty=self.value_penalty,
                 reward_net_arch=self.reward_net_arch,
