@@ -133,6 +133,17 @@ def test_a_row_with_one_evaluation_is_drawn(tmp_path, monkeypatch):
     assert single.get_marker() not in ("None", "", " ", None) and single.get_markersize() > 0
 
 
+def test_checkpoint_headers_name_the_reference_row_only_where_the_folder_has_it(tmp_path):
+    (tmp_path / "runs").mkdir()
+    header = ",".join(runs.RUN_FIELDS)
+    for algo, value in {"a": 2.0, "b": 4.0}.items():
+        (tmp_path / "runs" / f"{algo}_seed0.csv").write_text(f"{header}\n{algo},0,100,{value},0.0,1.0,1.0\n")
+    with_b = table_rows(summarize(str(tmp_path), None, ["a", "b"], checkpoints=[100], ratio_to="b"))["a"]
+    assert with_b["return at 100, median [range] (x b)"] == "2.0 [2.0-2.0] (x0.50)"
+    without = table_rows(summarize(str(tmp_path), None, ["a", "b"], checkpoints=[100], ratio_to="sac"))["a"]
+    assert without["return at 100, median [range]"] == "2.0 [2.0-2.0]"
+
+
 def test_a_claim_of_a_dead_process_is_taken_over(tmp_path):
     path = str(tmp_path / "runs" / "x_seed0.claim")
     assert runs.claim(path) and not runs.claim(path)  # this process holds it

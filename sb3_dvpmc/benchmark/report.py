@@ -92,9 +92,11 @@ def summarize(
         ("ms per predict call, 8 envs", stat("act_ms_batch8", "{:.2f}")),
         ("matmul time / planning time, 8 envs", stat("matmul_fraction_batch8", "{:.2f}")),
     ]
+    # The header names the reference row only where the folder has one (e.g. no "x mf_d" for DVPMC ablations).
+    ratio_note = f" (x {ratio_to})" if any(r["algo"] == ratio_to for r in rows) else ""
     for step in checkpoints:
         name = f"{at.replace('_', ' ')} {step:,}"
-        columns.append((f"{name}, median [range] (x {ratio_to})", with_ratio(f"{at}_{step}")))
+        columns.append((f"{name}, median [range]{ratio_note}", with_ratio(f"{at}_{step}")))
         columns.append((f"{name}, IQM [95% CI]", stat(f"{at}_{step}", at_fmt, iqm_ci)))
 
     listed = [name for algo in algos for name, _, _ in variants(algo)]  # ablation rows after their run
