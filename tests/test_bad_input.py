@@ -235,9 +235,10 @@ def test_unknown_or_duplicated_planner_kwargs_are_named(planner_kwargs, match):
         ({"dynamics_model": "ensemble", "ensemble_kwargs": {"uncertainty_penalty": -1.0}}, r"uncertainty_penalty=-1\.0"),
         ({"dynamics_model": "ensemble", "ensemble_kwargs": {"particles": 4}}, r"Unknown ensemble_kwargs keys \['particles'\]"),
         ({"dynamics_model": "ensemble", "policy_kwargs": {"batch_norm": True}}, r"batch_norm=True.*ensemble"),
+        ({"policy_kwargs": {"value_layer_norm": "yes"}}, r"value_layer_norm='yes'; use True or False"),
     ],
 )
-def test_invalid_ensemble_settings_are_rejected_before_any_env_is_built(kwargs, match):
+def test_invalid_model_settings_are_rejected_before_any_env_is_built(kwargs, match):
     # An env id that does not exist: building it would fail with gymnasium's error instead.
     with pytest.raises(ValueError, match=r"Invalid DVPMC hyperparameter.*" + match):
         DVPMC("MlpPolicy", "NoSuchEnv-v0", **kwargs)

@@ -329,6 +329,9 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         )
         check_not_in_policy_kwargs("DVPMC", own, policy_kwargs)
         check_num_threads("DVPMC", num_threads)
+        layer_norm = (policy_kwargs or {}).get("value_layer_norm", False)
+        if not isinstance(layer_norm, (bool, np.bool_)):
+            raise ValueError(f"Invalid DVPMC hyperparameter: policy_kwargs value_layer_norm={layer_norm!r}; use True or False")
         if dynamics_model == "ensemble" and (policy_kwargs or {}).get("batch_norm"):
             raise ValueError(
                 "Invalid DVPMC hyperparameter: policy_kwargs batch_norm=True is not supported with dynamics_model='ensemble'"
