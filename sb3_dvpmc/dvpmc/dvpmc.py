@@ -17,7 +17,8 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
-from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
+from stable_baselines3.sac import SAC
 
 from sb3_dvpmc.common.buffer_utils import check_n_step_buffer, sample_action_sequences
 from sb3_dvpmc.common.ensemble import check_ensemble_settings
@@ -36,9 +37,13 @@ from sb3_dvpmc.common.utils import (
     is_finite_number,
     torch_threads,
 )
-from sb3_dvpmc.dvpmc.policies import DVPMCPolicy, MlpPolicy, MultiInputPolicy, PlannerState
+from sb3_dvpmc.dvpmc.policies import VALUE_LEARNERS, DVPMCPolicy, MlpPolicy, MultiInputPolicy, PlannerState
 
 SelfDVPMC = TypeVar("SelfDVPMC", bound="DVPMC")
+
+#: The SB3 SAC settings that ``sac_kwargs`` may give the actor-critic of ``value_learner="sac"``;
+#: its batch size, discount and updates per env step are DVPMC's own.
+SAC_KEYS = ("learning_rate", "tau", "ent_coef", "target_update_interval", "target_entropy", "policy_kwargs")
 
 # DVPMC's own planner settings; each planner gets those it has (MPPI has no elites).
 _PLANNER_ARGS = ("horizon", "population_size", "n_elites", "n_iterations")
@@ -251,6 +256,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         value_rollout_steps: int = 0,
         value_rollout_noise: float = 0.25,
         value_expectile: float = 0.5,
+        value_learner: str = "td",
+        sac_kwargs: dict[str, Any] | None = None,
         planner: str = "cem",
         objective: str = "reward_value",
         horizon: int = 10,
@@ -297,6 +304,9 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             value_rollout_steps=value_rollout_steps,
             value_rollout_noise=value_rollout_noise,
             value_expectile=value_expectile,
+            value_learner=value_learner,
+            sac_kwargs=sac_kwargs,
+            value_layer_norm=(policy_kwargs or {}).get("value_layer_norm", False),
         )
         acting = dict(
             planner=planner,
@@ -403,6 +413,10 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         self.value_rollout_steps = int(value_rollout_steps)
         self.value_rollout_noise = float(value_rollout_noise)
         self.value_expectile = float(value_expectile)
+        self.value_learner = value_learner
+        self.sac_kwargs = dict(sac_kwargs or {})
+        #: The SB3 SAC that trains the policy's actor-critic (``value_learner="sac"``), rebuilt at load.
+        self._sac: SAC | None = None
 
         self._last_model_fit_step = -1
         self._episodes_since_model_fit = 0
@@ -465,6 +479,35 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             check_value_ensemble(params["n_values"], params["value_penalty"])
         except ValueError as error:
             raise ValueError(f"Invalid DVPMC hyperparameter {error}") from error
+        if params["value_learner"] not in VALUE_LEARNERS:
+            raise bad("value_learner", f"supported value learners are {list(VALUE_LEARNERS)}")
+        sac_kwargs = params["sac_kwargs"]
+        if params["value_learner"] == "sac":
+            if params["objective"] == "reward":
+                raise bad("value_learner", "objective='reward' scores without a value: use 'reward_value' or 'value'")
+            # Settings of the TD value model, which the actor-critic replaces.
+            td_only = dict(
+                n_values=1,
+                value_penalty=0.0,
+                value_expansion=0,
+                value_rollout_steps=0,
+                value_expectile=0.5,
+                value_layer_norm=False,
+            )
+            for name, default in td_only.items():
+                if params[name] != default:
+                    raise ValueError(
+                        f"Invalid DVPMC hyperparameter {name}={params[name]!r}: it shapes the TD-learned value "
+                        f"model of value_learner='td', not the actor-critic of value_learner='sac'"
+                    )
+            if sac_kwargs is not None:
+                if not isinstance(sac_kwargs, dict):
+                    raise bad("sac_kwargs", f"it must be a dict with keys among {list(SAC_KEYS)}")
+                unknown = sorted(set(sac_kwargs) - set(SAC_KEYS))
+                if unknown:
+                    raise bad("sac_kwargs", f"unknown keys {unknown}; supported keys are {list(SAC_KEYS)}")
+        elif sac_kwargs is not None:
+            raise bad("sac_kwargs", "it configures the actor-critic of value_learner='sac' only")
 
     @staticmethod
     def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space, replay_buffer_class: Any) -> None:
@@ -512,6 +555,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             ensemble_kwargs=self.ensemble_kwargs,
             n_values=self.n_values,
             value_penalty=self.value_penalty,
+            value_learner=self.value_learner,
+            actor_critic_kwargs=self.sac_kwargs.get("policy_kwargs"),
             planner_seed=0 if self.seed is None else int(self.seed),
         )
         try:
@@ -519,6 +564,43 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         finally:
             self.policy_kwargs = user_kwargs
         self._attach_goal_reward()
+        if self.value_learner == "sac":
+            self._sac = self._make_sac()
+
+    def _make_sac(self) -> SAC:
+        """An SB3 SAC that trains the policy's actor-critic on DVPMC's replay buffer (its own
+        ``train``), with ``sac_kwargs``, DVPMC's batch size and discount."""
+        actor_critic = self.policy.actor_critic
+        assert actor_critic is not None
+        settings = {key: value for key, value in self.sac_kwargs.items() if key != "policy_kwargs"}
+        if settings.get("target_entropy", "auto") == "auto":
+            # SAC's own "auto" (-dim of the action space), which it would read from an env it has not got.
+            settings["target_entropy"] = -float(np.prod(self.action_space.shape))  # type: ignore[arg-type]
+        sac = SAC(
+            "MlpPolicy",
+            None,  # type: ignore[arg-type]
+            buffer_size=1,  # it samples DVPMC's buffer
+            batch_size=self.batch_size,
+            gamma=self.gamma,
+            policy_kwargs=self.sac_kwargs.get("policy_kwargs"),
+            device=self.device,
+            _init_setup_model=False,
+            **settings,
+        )
+        sac.observation_space, sac.action_space, sac.n_envs = actor_critic.observation_space, self.action_space, self.n_envs
+        sac._setup_model()
+        # Train the policy's networks, not those SAC just built, and its saved entropy coefficient.
+        sac.policy = actor_critic
+        sac._create_aliases()
+        sac.batch_norm_stats = get_parameters_by_name(sac.critic, ["running_"])
+        sac.batch_norm_stats_target = get_parameters_by_name(sac.critic_target, ["running_"])
+        if sac.ent_coef_optimizer is not None:
+            assert sac.log_ent_coef is not None
+            with th.no_grad():
+                self.policy.log_ent_coef.copy_(sac.log_ent_coef)
+            sac.log_ent_coef = self.policy.log_ent_coef
+            sac.ent_coef_optimizer = th.optim.Adam([sac.log_ent_coef], lr=sac.lr_schedule(1))
+        return sac
 
     def _apply_acting(self, acting: dict[str, Any]) -> None:
         self.policy.set_planner(dvpmc_planner_settings(acting))
@@ -541,7 +623,14 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         optimizers = ["policy.optimizer", "policy.model_optimizer"]
         if self.policy.prior_optimizer is not None:
             optimizers.append("policy.prior_optimizer")
+        if self._sac is not None:
+            optimizers += ["policy.actor_critic.actor.optimizer", "policy.actor_critic.critic.optimizer"]
+            if self._sac.ent_coef_optimizer is not None:
+                optimizers.append("_sac.ent_coef_optimizer")
         return ["policy", *optimizers], []
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_sac"]
 
     # ------------------------------------------------------------------ acting
     def _sample_action(
@@ -758,6 +847,16 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             self.logger.record("time/planning_ms", 1000.0 * self._planning_time / self._planning_calls)
         if self.objective == "reward":
             return  # no value in the score: nothing to learn by TD
+        if self._sac is not None:
+            # SB3's SAC updates on DVPMC's buffer, at DVPMC's progress (its learning-rate schedule).
+            sac = self._sac
+            sac.replay_buffer, sac._vec_normalize_env = self.replay_buffer, self._vec_normalize_env
+            sac._current_progress_remaining = self._current_progress_remaining
+            sac.set_logger(self.logger)
+            sac.train(gradient_steps, batch_size)
+            self._n_updates += gradient_steps
+            self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+            return
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         value, value_target = self.policy.value, self.policy.value_target

@@ -8,6 +8,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
 from sb3_dvpmc.common.ensemble import make_dynamics
@@ -20,6 +21,10 @@ from sb3_dvpmc.common.rollout import OBJECTIVES, ImaginedRollout, TransitionFn
 
 #: The planner memory as SB3's ``state``: one numpy array per memory entry, in the planner's order.
 PlannerState = tuple[np.ndarray, ...]
+
+#: How the value that ends the planner's scores is learned: ``"td"``, the value model by TD(0), or
+#: ``"sac"``, an SB3 SAC actor-critic trained off-policy on the same replay buffer.
+VALUE_LEARNERS = ("td", "sac")
 
 
 class DVPMCPolicy(BasePolicy):
@@ -57,6 +62,11 @@ class DVPMCPolicy(BasePolicy):
     :param n_values: Heads of the value model (see :class:`~sb3_dvpmc.common.models.ValueModel`), 1 by default.
     :param value_penalty: :math:`\\kappa` of the value heads' lower confidence bound
         :math:`\\operatorname{mean} - \\kappa \\operatorname{std}`, used by the planner and the TD targets.
+    :param value_learner: ``"td"`` (the value model, trained by TD(0) by the algorithm) or ``"sac"``:
+        an SB3 ``SACPolicy`` (:attr:`actor_critic`) whose :meth:`actor_critic_value` is the value of
+        the planner's scores, with the log entropy coefficient ``log_ent_coef`` beside it.
+    :param actor_critic_kwargs: Keyword arguments of that ``SACPolicy`` (its ``net_arch``, ...); only
+        with ``value_learner="sac"``.
     :param reward_net_arch: Hidden layers of the reward model.
     :param termination_net_arch: Hidden layers of the termination classifier.
     :param activation_fn: Activation of all networks (ReLU, as in the paper).
@@ -102,6 +112,8 @@ class DVPMCPolicy(BasePolicy):
         value_layer_norm: bool = False,
         n_values: int = 1,
         value_penalty: float = 0.0,
+        value_learner: str = "td",
+        actor_critic_kwargs: dict[str, Any] | None = None,
         reward_net_arch: list[int] | None = None,
         termination_net_arch: list[int] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
@@ -133,6 +145,10 @@ class DVPMCPolicy(BasePolicy):
         )
         if objective not in OBJECTIVES:
             raise ValueError(f"Unknown objective={objective!r}; supported objectives: {list(OBJECTIVES)}")
+        if value_learner not in VALUE_LEARNERS:
+            raise ValueError(f"value_learner={value_learner!r}: supported value learners are {list(VALUE_LEARNERS)}")
+        if actor_critic_kwargs is not None and value_learner != "sac":
+            raise ValueError("actor_critic_kwargs configures the actor-critic of value_learner='sac' only")
         if not 0.0 <= prior_fraction < 1.0:
             raise ValueError(f"prior_fraction={prior_fraction!r}: it must be in [0, 1) (0 disables the policy prior)")
         if prior_objective not in PRIOR_OBJECTIVES:
@@ -187,6 +203,17 @@ class DVPMCPolicy(BasePolicy):
             dynamics_model, obs_dim, action_dim, self.dynamics_net_arch, activation_fn, batch_norm, fixed_dim, ensemble_kwargs
         )
         self.n_values, self.value_penalty = int(n_values), float(value_penalty)
+        self.value_learner = value_learner
+        self.actor_critic_kwargs = dict(actor_critic_kwargs or {})
+        self.actor_critic: SACPolicy | None = None
+        if value_learner == "sac":
+            if self.goal_based:
+                raise ValueError("value_learner='sac' is supported for Box observations only, not on goal-based tasks")
+            # SB3's SAC networks on the model frame's observations; the algorithm trains them.
+            flat_space = spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+            self.actor_critic = SACPolicy(flat_space, action_space, lr_schedule, **self.actor_critic_kwargs)
+            # The entropy coefficient (log scale) lives here so that it is saved with the weights.
+            self.log_ent_coef = nn.Parameter(th.zeros(1))
         value_args = (obs_dim, self.value_net_arch, activation_fn, self.goal_based, self.n_values, self.value_penalty)
         self.value = ValueModel(*value_args, layer_norm=self.value_layer_norm)
         self.value_target = ValueModel(*value_args, layer_norm=self.value_layer_norm)
@@ -246,6 +273,8 @@ class DVPMCPolicy(BasePolicy):
                 value_layer_norm=self.value_layer_norm,
                 n_values=self.n_values,
                 value_penalty=self.value_penalty,
+                value_learner=self.value_learner,
+                actor_critic_kwargs=self.actor_critic_kwargs or None,
                 reward_net_arch=self.reward_net_arch,
                 termination_net_arch=self.termination_net_arch,
                 activation_fn=self.activation_fn,
@@ -315,8 +344,17 @@ class DVPMCPolicy(BasePolicy):
                 return model(next_obs)
 
         dynamics = self._planning_module("dynamics")
-        value = self._planning_module("value") if value_fn is None else value_fn
+        value = value_fn
+        if value is None:
+            value = self._planning_module("value") if self.actor_critic is None else self.actor_critic_value
         return ImaginedRollout(dynamics, value, reward_fn, termination_fn, self.objective, self.gamma)
+
+    def actor_critic_value(self, obs: th.Tensor) -> th.Tensor:
+        """The value of ``value_learner="sac"`` for model-frame observations ``(batch, obs_dim)``:
+        the smaller of the critics' :math:`Q(s, \\mu(s))` at the actor's deterministic action."""
+        assert self.actor_critic is not None
+        action = self.actor_critic.actor(obs, deterministic=True)
+        return th.cat(self.actor_critic.critic(obs, action), dim=1).min(dim=1).values
 
     def plan(
         self, obs: th.Tensor, memory: PlannerMemory | None = None, deterministic: bool = False
