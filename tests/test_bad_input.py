@@ -87,6 +87,11 @@ def test_value_rollouts_on_goal_based_tasks_are_rejected():
         DVPMC("MultiInputPolicy", PointGoalEnv(), replay_buffer_class=HerReplayBuffer, value_rollout_steps=3)
 
 
+def test_sac_value_learner_on_goal_based_tasks_is_rejected():
+    with pytest.raises(ValueError, match=r"value_learner='sac' is supported for Box observations only"):
+        DVPMC("MultiInputPolicy", PointGoalEnv(), replay_buffer_class=HerReplayBuffer, value_learner="sac")
+
+
 def test_n_step_buffer_with_another_gamma_is_rejected():
     # The buffer's returns would be discounted with 0.99, the bootstrap with 0.9.
     with pytest.raises(ValueError, match=r"gamma=0\.99.*algorithm's gamma is 0\.9"):
@@ -142,6 +147,18 @@ def test_n_step_buffer_with_another_gamma_is_rejected():
         ({"value_expectile": float("nan")}, r"value_expectile=nan"),
         ({"value_expectile": "0.7"}, r"value_expectile='0\.7'"),
         ({"value_expectile": 0.7, "objective": "reward"}, r"value_expectile=0\.7: objective='reward' learns no value"),
+        ({"value_learner": "q"}, r"value_learner='q': supported value learners are \['td', 'sac'\]"),
+        ({"value_learner": "sac", "objective": "reward"}, r"value_learner='sac': objective='reward' scores without a value"),
+        ({"value_learner": "sac", "n_values": 3}, r"n_values=3: it shapes the TD-learned value model"),
+        ({"value_learner": "sac", "value_expectile": 0.7}, r"value_expectile=0\.7: it shapes the TD-learned value"),
+        ({"value_learner": "sac", "value_rollout_steps": 3}, r"value_rollout_steps=3: it shapes the TD-learned value"),
+        (
+            {"value_learner": "sac", "policy_kwargs": {"value_layer_norm": True}},
+            r"value_layer_norm=True: it shapes the TD-learned value",
+        ),
+        ({"value_learner": "sac", "sac_kwargs": {"buffer_size": 10}}, r"sac_kwargs=.*unknown keys \['buffer_size'\]"),
+        ({"value_learner": "sac", "sac_kwargs": [("tau", 0.1)]}, r"sac_kwargs=.*it must be a dict"),
+        ({"sac_kwargs": {"tau": 0.1}}, r"sac_kwargs=.*value_learner='sac' only"),
     ],
 )
 def test_invalid_hyperparameters_are_rejected(kwargs, match):

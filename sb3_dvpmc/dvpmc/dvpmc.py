@@ -366,6 +366,11 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
                         "DVPMC on a goal-based task takes its rewards from the env's compute_reward; "
                         "reward_fn is supported for Box observations only."
                     )
+                if value_learner == "sac":
+                    raise ValueError(
+                        "DVPMC's value_learner='sac' is supported for Box observations only, not on goal-based tasks "
+                        "(use value_learner='td', whose value V(s, g) learns from HerReplayBuffer's relabelled goals)."
+                    )
         super().__init__(
             policy,
             env,
