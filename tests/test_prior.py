@@ -169,8 +169,10 @@ def test_dvpmc_trains_the_value_prior_from_all_states_and_keeps_it_after_load(dy
 
 
 def test_bad_prior_objective_or_horizon_is_refused_before_training():
-    with pytest.raises(ValueError, match=r"prior_objective='bc'.*\['imitation', 'value'\]"):
+    with pytest.raises(ValueError, match=r"prior_objective='bc'.*\['imitation', 'value', 'actor'\]"):
         DVPMC("MlpPolicy", "Pendulum-v1", prior_fraction=0.25, prior_objective="bc")
+    with pytest.raises(ValueError, match=r"prior_objective='actor': the proposals come from the actor of value_learner='sac'"):
+        DVPMC("MlpPolicy", "Pendulum-v1", prior_fraction=0.25, prior_objective="actor")
     with pytest.raises(ValueError, match="prior_horizon=0: it must be an integer >= 1"):
         DVPMC("MlpPolicy", "Pendulum-v1", prior_fraction=0.25, prior_objective="value", policy_kwargs=dict(prior_horizon=0))
 

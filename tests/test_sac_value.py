@@ -77,6 +77,33 @@ def test_planner_scores_end_with_the_actor_critics_value():
     th.testing.assert_close(unchanged, after)
 
 
+def test_the_sac_actor_proposes_once_it_was_trained():
+    model = make_sac_model(prior_fraction=0.5, prior_objective="actor", horizon=2)
+    policy = model.policy
+    assert policy.prior is None and policy.n_proposals == 2  # half of the population of 4
+    seen = []
+    plan = policy.planner.plan
+
+    def recording_plan(*args, proposals=None, **kwargs):
+        seen.append(proposals)
+        return plan(*args, proposals=proposals, **kwargs)
+
+    policy.planner.plan = recording_plan
+    obs = np.eye(3, dtype=np.float32)
+    model.predict(obs, deterministic=True)
+    assert seen[-1] is None  # an untrained actor does not propose
+    fill(model, TRANSITIONS, copies=4)
+    model.train(gradient_steps=3, batch_size=8)
+    model.predict(obs, deterministic=True)
+    proposals = seen[-1]
+    assert proposals.shape == (3, 2, 2, 1)
+    with th.no_grad():
+        mean_action = policy.actor_critic.actor(th.as_tensor(obs), deterministic=True)
+    # The first proposal of each env starts with the actor's own action, the second with noise on it.
+    th.testing.assert_close(proposals[:, 0, 0], mean_action)
+    assert not th.allclose(proposals[:, 1, 0], mean_action)
+
+
 def test_sac_value_learner_travels_with_save_and_load(tmp_path):
     model = make_sac_model(sac_kwargs={"learning_rate": 1e-3, "tau": 0.1})
     fill(model, TRANSITIONS, copies=4)

@@ -10,8 +10,45 @@ from sb3_dvpmc.common.models import build_mlp
 from sb3_dvpmc.common.normalization import Normalizer
 from sb3_dvpmc.common.rollout import ImaginedRollout
 
-#: How the prior learns: ``"imitation"`` of the executed actions, or ``"value"`` through the model and value.
-PRIOR_OBJECTIVES = ("imitation", "value")
+#: Where the proposals come from: a prior network that learns by ``"imitation"`` of the executed
+#: actions or as an actor through the model and value (``"value"``), or the ``"actor"`` of an
+#: actor-critic that the algorithm trains (DVPMC's ``value_learner="sac"``).
+PRIOR_OBJECTIVES = ("imitation", "value", "actor")
+
+
+def propose_sequences(
+    policy_fn: Callable[[th.Tensor], th.Tensor],
+    action_dim: int,
+    noise_std: float,
+    obs: th.Tensor,
+    rollout: ImaginedRollout,
+    n_proposals: int,
+    horizon: int,
+    generator: th.Generator | None = None,
+) -> th.Tensor:
+    """
+    Action sequences imagined with a deterministic policy plus Gaussian noise through the model's
+    deterministic prediction; the first sequence of each env is the noise-free policy's.
+
+    :param policy_fn: ``states -> actions`` in ``[-1, 1]``, on model-frame observations.
+    :param action_dim: Size of the action.
+    :param noise_std: Standard deviation of the noise, in units of the normalised action range.
+    :param obs: Current observations ``(n_envs, obs_dim)`` (model frame).
+    :param rollout: The imagined rollout of the planner's model.
+    :param n_proposals: Sequences per env.
+    :param horizon: Length of each sequence.
+    :param generator: Random generator of the noise.
+    :return: Proposals ``(n_envs, n_proposals, horizon, action_dim)`` in ``[-1, 1]``.
+    """
+    n_envs = obs.shape[0]
+
+    def act(step: int, state: th.Tensor) -> th.Tensor:
+        noise = th.randn(state.shape[0], action_dim, device=obs.device, generator=generator)
+        noise.view(n_envs, n_proposals, -1)[:, 0] = 0.0
+        return (policy_fn(state) + noise_std * noise).clamp(-1.0, 1.0)
+
+    imagined = rollout(obs, policy=act, n_sequences=n_proposals, horizon=horizon, score=False, particles=False)
+    return imagined.actions
 
 
 class PolicyPrior(nn.Module):
@@ -77,15 +114,7 @@ class PolicyPrior(nn.Module):
         :param generator: Random generator of the noise.
         :return: Proposals ``(n_envs, n_proposals, horizon, action_dim)`` in ``[-1, 1]``.
         """
-        n_envs = obs.shape[0]
-
-        def act(step: int, state: th.Tensor) -> th.Tensor:
-            noise = th.randn(state.shape[0], self.action_dim, device=obs.device, generator=generator)
-            noise.view(n_envs, n_proposals, -1)[:, 0] = 0.0  # the first proposal of each env is the noise-free prior
-            return (self(state) + self.noise_std * noise).clamp(-1.0, 1.0)
-
-        imagined = rollout(obs, policy=act, n_sequences=n_proposals, horizon=horizon, score=False, particles=False)
-        return imagined.actions
+        return propose_sequences(self, self.action_dim, self.noise_std, obs, rollout, n_proposals, horizon, generator)
 
 
 def fit_prior(

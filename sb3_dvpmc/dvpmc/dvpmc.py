@@ -162,6 +162,21 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         ICLR 2022, https://arxiv.org/abs/2110.06169); below 0.5, towards the worst. It applies to
         the real TD targets and to those of ``value_rollout_steps``. Needs
         ``objective="reward_value"`` or ``"value"``.
+    :param value_learner: How the value that ends the planner's scores is learned: ``"td"``
+        (default, the paper's): the value model :math:`V(s)` by TD(0) on the replay buffer, which
+        estimates the value of the planners that collected the data; ``"sac"``: an SB3 SAC
+        actor-critic trained off-policy on the same buffer, ``gradient_steps`` SAC updates (SB3's
+        own ``SAC.train``) per training round, and the value is
+        :math:`\\min_i Q_i(s, \\mu(s))` at the actor's deterministic action, the value of an
+        improving actor (the terminal value of Sikchi, Zhou & Held, "Learning Off-Policy with
+        Online Planning", CoRL 2021, https://arxiv.org/abs/2008.10066). The TD value
+        model's settings (``n_values``, ``value_penalty``, ``value_expansion``,
+        ``value_rollout_steps``, ``value_expectile``, ``value_layer_norm``) then do not apply and
+        are refused; Box observations only.
+    :param sac_kwargs: Settings of that SAC (only with ``value_learner="sac"``): ``learning_rate``,
+        ``tau``, ``ent_coef``, ``target_update_interval``, ``target_entropy`` and ``policy_kwargs``
+        (its networks), each SB3's default when not given; its batch size and discount are
+        ``batch_size`` and ``gamma``.
     :param planner: Planner name: ``"cem"`` (the paper's), ``"mppi"``, ``"icem"`` or ``"random"`` (random shooting; see
         :mod:`sb3_dvpmc.common.planners` and ``docs/dvpmc.md``).
     :param objective: Trajectory score, ``"reward_value"`` (default), ``"value"`` (the paper's) or
@@ -195,7 +210,10 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         ``prior_noise_std`` and ``prior_horizon``.
     :param prior_objective: How the prior is fitted: ``"imitation"`` (behaviour cloning of the
         executed, planned actions) or ``"value"`` (an actor trained through the models and value to
-        maximise the imagined return of its own ``prior_horizon``-step rollouts from buffer states).
+        maximise the imagined return of its own ``prior_horizon``-step rollouts from buffer states),
+        or ``"actor"``: no prior network; the SAC actor of ``value_learner="sac"`` proposes, its
+        deterministic action plus noise of standard deviation ``prior_noise_std`` at every imagined
+        step (the actor-guided proposals of Sikchi, Zhou & Held 2021, cited at ``value_learner``).
     :param dynamics_model: The predictive model: ``"deterministic"`` (default, one MLP trained with
         the MSE, as in the paper) or ``"ensemble"`` (a probabilistic ensemble trained with the
         Gaussian NLL on bootstrap resamples, whose imagined trajectories are PETS particles; see
@@ -513,6 +531,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
                     raise bad("sac_kwargs", f"unknown keys {unknown}; supported keys are {list(SAC_KEYS)}")
         elif sac_kwargs is not None:
             raise bad("sac_kwargs", "it configures the actor-critic of value_learner='sac' only")
+        if params["prior_objective"] == "actor" and params["value_learner"] != "sac":
+            raise bad("prior_objective", "the proposals come from the actor of value_learner='sac': set it")
 
     @staticmethod
     def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space, replay_buffer_class: Any) -> None:
@@ -859,6 +879,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             sac._current_progress_remaining = self._current_progress_remaining
             sac.set_logger(self.logger)
             sac.train(gradient_steps, batch_size)
+            if self.prior_fraction > 0 and self.prior_objective == "actor":
+                self.policy.prior_fitted.fill_(True)
             self._n_updates += gradient_steps
             self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
             return

@@ -16,7 +16,7 @@ from sb3_dvpmc.common.frame import ModelFrame
 from sb3_dvpmc.common.goals import check_goal_spaces, flatten_goal_obs, goal_dims
 from sb3_dvpmc.common.models import RewardModel, TerminationModel, ValueModel
 from sb3_dvpmc.common.planners import BasePlanner, CEMSettings, PlannerMemory, PlannerSettings, make_planner
-from sb3_dvpmc.common.prior import PRIOR_OBJECTIVES, PolicyPrior
+from sb3_dvpmc.common.prior import PRIOR_OBJECTIVES, PolicyPrior, propose_sequences
 from sb3_dvpmc.common.rollout import OBJECTIVES, ImaginedRollout, TransitionFn
 
 #: The planner memory as SB3's ``state``: one numpy array per memory entry, in the planner's order.
@@ -81,7 +81,9 @@ class DVPMCPolicy(BasePolicy):
     :param prior_fraction: Fraction of the planner's population proposed by a learned policy prior
         (:class:`~sb3_dvpmc.common.prior.PolicyPrior`), in ``[0, 1)``; 0 disables the prior.
     :param prior_objective: How the prior learns: ``"imitation"`` (behaviour cloning of the executed
-        actions) or ``"value"`` (an actor maximising its imagined return through the models and value).
+        actions) or ``"value"`` (an actor maximising its imagined return through the models and value);
+        ``"actor"``: no prior network, the proposals come from the actor of ``value_learner="sac"``
+        (its deterministic action plus ``prior_noise_std`` noise), once the algorithm trained it.
     :param prior_horizon: Imagined steps of the ``"value"`` objective's rollouts, at least 1.
     :param prior_net_arch: Hidden layers of the policy prior.
     :param prior_noise_std: Noise added to the prior's actions in its proposals (normalised units).
@@ -153,6 +155,8 @@ class DVPMCPolicy(BasePolicy):
             raise ValueError(f"prior_fraction={prior_fraction!r}: it must be in [0, 1) (0 disables the policy prior)")
         if prior_objective not in PRIOR_OBJECTIVES:
             raise ValueError(f"prior_objective={prior_objective!r}: supported objectives are {list(PRIOR_OBJECTIVES)}")
+        if prior_objective == "actor" and value_learner != "sac":
+            raise ValueError("prior_objective='actor' proposes with the actor of value_learner='sac', which is not set")
         if not (isinstance(prior_horizon, (int, np.integer)) and not isinstance(prior_horizon, bool) and prior_horizon >= 1):
             raise ValueError(f"prior_horizon={prior_horizon!r}: it must be an integer >= 1")
         assert isinstance(action_space, spaces.Box)
@@ -232,9 +236,9 @@ class DVPMCPolicy(BasePolicy):
         # An untrained classifier predicts p = 0.5 everywhere: only trust it once terminations were seen.
         self.register_buffer("termination_seen", th.zeros((), dtype=th.bool))
         self.prior = None
-        if prior_fraction > 0:
+        if prior_fraction > 0 and prior_objective != "actor":
             self.prior = PolicyPrior(obs_dim, action_dim, self.prior_net_arch, activation_fn, prior_noise_std)
-        # The prior only proposes once it was fitted.
+        # The prior (or the actor) only proposes once it was fitted.
         self.register_buffer("prior_fitted", th.zeros((), dtype=th.bool))
 
         self.optimizer = optimizer_class(self.value.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
@@ -257,7 +261,7 @@ class DVPMCPolicy(BasePolicy):
     def n_proposals(self) -> int:
         """Sequences per env that the policy prior proposes to the planner at every call."""
         population = int(getattr(self.planner.settings, "population_size", 0))
-        if self.prior is None or population < 2:
+        if self.prior_fraction == 0 or population < 2:
             return 0
         return min(max(1, round(self.prior_fraction * population)), self.planner.settings.max_proposals())
 
@@ -374,8 +378,22 @@ class DVPMCPolicy(BasePolicy):
         rollout = self.make_rollout()
         rollout.generator = generator
         proposals = None
-        if self.prior is not None and bool(self.prior_fitted) and self.n_proposals > 0:
-            proposals = self.prior.propose(obs, rollout, self.n_proposals, self.planner.horizon, generator)
+        if bool(self.prior_fitted) and self.n_proposals > 0:
+            if self.prior is not None:
+                proposals = self.prior.propose(obs, rollout, self.n_proposals, self.planner.horizon, generator)
+            else:
+                assert self.actor_critic is not None
+                actor = self.actor_critic.actor
+                proposals = propose_sequences(
+                    lambda states: actor(states, deterministic=True),
+                    self.action_dim,
+                    self.prior_noise_std,
+                    obs,
+                    rollout,
+                    self.n_proposals,
+                    self.planner.horizon,
+                    generator,
+                )
         return self.planner.plan(obs, rollout.score, memory, generator=generator, proposals=proposals)
 
     def _flat_obs(self, observation: PyTorchObs) -> th.Tensor:
