@@ -87,6 +87,13 @@ def test_value_rollouts_on_goal_based_tasks_are_rejected():
         DVPMC("MultiInputPolicy", PointGoalEnv(), replay_buffer_class=HerReplayBuffer, value_rollout_steps=3)
 
 
+@pytest.mark.parametrize("setting", [{"value_learner": "sac"}, {"actor_critic_kwargs": {"net_arch": [8]}}])
+def test_value_learner_settings_in_policy_kwargs_are_rejected(setting):
+    # DVPMC owns them (the actor-critic's networks come through sac_kwargs' policy_kwargs).
+    with pytest.raises(ValueError, match=rf"Setting given twice: DVPMC\({next(iter(setting))}="):
+        DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), policy_kwargs=setting)
+
+
 def test_sac_value_learner_on_goal_based_tasks_is_rejected():
     with pytest.raises(ValueError, match=r"value_learner='sac' is supported for Box observations only"):
         DVPMC("MultiInputPolicy", PointGoalEnv(), replay_buffer_class=HerReplayBuffer, value_learner="sac")

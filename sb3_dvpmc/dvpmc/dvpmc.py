@@ -353,6 +353,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             ensemble_kwargs=ensemble_kwargs,
             n_values=n_values,
             value_penalty=value_penalty,
+            value_learner=value_learner,
+            actor_critic_kwargs=(sac_kwargs or {}).get("policy_kwargs"),
             planner_seed=seed,
         )
         check_not_in_policy_kwargs("DVPMC", own, policy_kwargs)
