@@ -138,7 +138,7 @@ def sample_action_sequences(
     actions = buffer.actions[positions, env_indices[:, None]].astype(np.float32)
     ended = buffer.dones[positions, env_indices[:, None]] > 0
     # Step j is valid when no episode ended at steps 0..j-1 and position start + j is stored.
-    ended_before = np.cumsum(ended, axis=1) - ended
+    ended_before: np.ndarray = np.cumsum(ended, axis=1) - ended
     valid = (ended_before == 0) & (np.arange(steps)[None, :] <= newer[:, None])
     obs = buffer.observations[starts, env_indices].astype(np.float32)
     if vec_normalize_env is not None:
