@@ -91,14 +91,15 @@ def test_imagination_predicts_achieved_goal_and_holds_desired_goal(trained_point
     assert np.abs(predicted[:, :2] - true_next).mean() < 0.03
 
 
-def test_planner_scores_all_samples_with_one_compute_reward_call_per_step():
+def test_planner_scores_all_samples_with_one_compute_reward_call_per_iteration():
     model = point_model(n_envs=3)
     envs = [monitor.unwrapped for monitor in model.env.envs]
     obs = model.env.reset()
     model.predict(obs, deterministic=True)
-    # One call per horizon step and CEM iteration, on the first env, for 3 envs x 64 samples at once.
-    assert envs[0].n_compute_reward_calls == POINT_KWARGS["horizon"] * tiny_dvpmc_kwargs()["n_iterations"]
-    assert set(envs[0].compute_reward_batch_sizes) == {3 * POINT_KWARGS["population_size"]}
+    # One call per CEM iteration, on the first env, for every step of 3 envs x 64 samples at once.
+    assert envs[0].n_compute_reward_calls == tiny_dvpmc_kwargs()["n_iterations"]
+    batch = POINT_KWARGS["horizon"] * 3 * POINT_KWARGS["population_size"]
+    assert set(envs[0].compute_reward_batch_sizes) == {batch}
     assert envs[1].n_compute_reward_calls == envs[2].n_compute_reward_calls == 0
 
 

@@ -170,6 +170,39 @@ def test_termination_probabilities_discount_survival():
     assert score(rollout, 0.2, actions) == pytest.approx(expected, rel=1e-5)
 
 
+@pytest.mark.parametrize("objective", ["reward_value", "value"])
+def test_reward_termination_and_value_score_all_steps_in_one_call(objective):
+    calls: dict[str, list[int]] = {"reward": [], "termination": [], "value": []}
+
+    def counted(name, fn):
+        def wrapped(*args):
+            calls[name].append(args[0].shape[0])
+            return fn(*args)
+
+        return wrapped
+
+    p_end = lambda obs, action, next_obs: th.sigmoid(next_obs[:, 0])  # noqa: E731
+    rollout = make_rollout(counted("value", value), counted("reward", reward), counted("termination", p_end), objective)
+    obs, actions = th.tensor([[0.4], [-0.1]]), th.linspace(-1.0, 1.0, 2 * 3 * 4).reshape(2, 3, 4, 1)
+    scores = rollout.score(obs, actions)
+    assert calls["termination"] == [4 * 2 * 3]  # every step of every sequence of both envs at once
+    if objective == "reward_value":
+        assert calls["reward"] == [4 * 2 * 3] and calls["value"] == [2 * 3]  # the terminal value only
+    else:
+        assert calls["reward"] == [] and calls["value"] == [4 * 2 * 3]
+    # The same scores as the step-by-step sums of the hand-made models.
+    for env in range(2):
+        for seq in range(3):
+            states, rewards = hand_rollout(obs[env, 0].item(), actions[env, seq, :, 0].tolist())
+            alive = np.cumprod([1.0] + [1.0 - 1.0 / (1.0 + np.exp(-s)) for s in states[1:]])
+            if objective == "reward_value":
+                expected = sum(GAMMA**t * alive[t] * rewards[t] for t in range(4))
+                expected += GAMMA**4 * alive[4] * (3.0 * states[4] - 1.0)
+            else:
+                expected = sum(GAMMA ** (t - 1) * alive[t] * (3.0 * states[t] - 1.0) for t in range(1, 5))
+            assert scores[env, seq].item() == pytest.approx(expected, rel=1e-5, abs=1e-6)
+
+
 def test_rollout_rejects_bad_objectives_and_missing_models():
     with pytest.raises(ValueError, match="objective='return'"):
         make_rollout(value, reward, None, "return")

@@ -3,7 +3,8 @@
 One implementation serves every caller: the planners' scores (DVPMC, MPCMFRL's planner samplers),
 MPCMFRL's policy-guided lookahead, the policy prior's proposals and the model diagnostic. Everything
 is in the model frame (:class:`~sb3_dvpmc.common.frame.ModelFrame`) with actions scaled to ``[-1, 1]``,
-and all sequences of all envs (and all their particles) are one batch: one model call per step.
+and all sequences of all envs (and all their particles) are one batch: one dynamics call per step,
+then one call of the reward, termination and value models on all steps at once.
 """
 
 from collections.abc import Callable
@@ -160,9 +161,10 @@ class ImaginedRollout:
             step_fn = self.dynamics.propagator(rows, self.generator if generator is None else generator)
         if step_fn is None:  # the model's own prediction (a compiled copy stays compiled)
             step_fn = self.dynamics
-        alive = th.ones(rows, device=obs.device)
-        returns = th.zeros(rows, device=obs.device)
-        discount = 1.0
+        # The dynamics must run step by step; the reward, termination and value models do not feed
+        # back into it, so each scores all steps of the horizon in one call after the loop (fewer,
+        # larger products: per-call costs weigh on the planners' small batches).
+        here, moves, reached = [], [], []
         taken, states = [], [obs.reshape(n_envs, 1, obs_dim).expand(n_envs, n_sequences, obs_dim)] if keep_states else []
         for t in range(horizon):
             if actions is not None:
@@ -174,15 +176,10 @@ class ImaginedRollout:
             taken.append(action)
             row_action = action.unsqueeze(2).expand(n_envs, n_sequences, n_particles, action.shape[-1]).reshape(rows, -1)
             next_state = step_fn(state, row_action)
-            if score and self.objective != "value":
-                assert self.reward_fn is not None
-                returns = returns + discount * alive * self.reward_fn(state, row_action, next_state)
-            if score and self.termination_fn is not None:
-                alive = alive * (1.0 - self.termination_fn(state, row_action, next_state).float().clamp(0.0, 1.0))
-            if score and self.objective == "value":
-                assert self.value_fn is not None
-                returns = returns + discount * alive * self.value_fn(next_state)
-            discount *= self.gamma
+            if score:
+                here.append(state)
+                moves.append(row_action)
+                reached.append(next_state)
             state = next_state
             if keep_states:
                 states.append(state.reshape(n_envs, n_sequences, n_particles, obs_dim).mean(dim=2))
@@ -191,10 +188,50 @@ class ImaginedRollout:
             result.states = th.stack(states, dim=2)
         if not score:
             return result
-        if self.objective == "reward_value" and self.value_fn is not None:
-            returns = returns + discount * alive * self.value_fn(state)
+        returns = self._discounted_return(here, moves, reached, state)
         result.scores = self._aggregate(returns.reshape(n_envs, n_sequences, n_particles), particles)
         return result
+
+    def _discounted_return(
+        self, here: list[th.Tensor], moves: list[th.Tensor], reached: list[th.Tensor], last: th.Tensor
+    ) -> th.Tensor:
+        """
+        The objective's return of each row, with one call of each model on the transitions of all steps.
+
+        :param here: The states each step starts from, a list over the horizon of ``(rows, obs_dim)``.
+        :param moves: The actions of each step, ``(rows, action_dim)`` each.
+        :param reached: The states each step reaches, ``(rows, obs_dim)`` each.
+        :param last: The last state ``(rows, obs_dim)`` (the start state when the horizon is 0).
+        :return: ``(rows,)``.
+        """
+        horizon, (rows, device) = len(reached), (last.shape[0], last.device)
+        rewards = ends = values = None
+        if horizon > 0:
+            flat_here, flat_moves, flat_reached = th.cat(here), th.cat(moves), th.cat(reached)
+            if self.objective != "value":
+                assert self.reward_fn is not None
+                rewards = self.reward_fn(flat_here, flat_moves, flat_reached).reshape(horizon, rows)
+            if self.termination_fn is not None:
+                p_end = self.termination_fn(flat_here, flat_moves, flat_reached)
+                ends = p_end.float().clamp(0.0, 1.0).reshape(horizon, rows)
+            if self.objective == "value":
+                assert self.value_fn is not None
+                values = self.value_fn(flat_reached).reshape(horizon, rows)
+        # Accumulated step by step, in the order of the sums in the class docstring.
+        alive = th.ones(rows, device=device)
+        returns = th.zeros(rows, device=device)
+        discount = 1.0
+        for t in range(horizon):
+            if rewards is not None:
+                returns = returns + discount * alive * rewards[t]
+            if ends is not None:
+                alive = alive * (1.0 - ends[t])
+            if values is not None:
+                returns = returns + discount * alive * values[t]
+            discount *= self.gamma
+        if self.objective == "reward_value" and self.value_fn is not None:
+            returns = returns + discount * alive * self.value_fn(last)
+        return returns
 
     def _aggregate(self, returns: th.Tensor, particles: bool) -> th.Tensor:
         # Mean over particles minus lambda times their standard deviation.
