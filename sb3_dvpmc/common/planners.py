@@ -3,7 +3,7 @@
 A planner receives a batch of current observations and a ``score_fn`` that maps action sequences
 to scores, and returns one action per observation. Everything is batched: the planner samples the
 action sequences of all environments at once as one ``(n_envs, population, horizon, action_dim)``
-tensor, and the score function evaluates them in one model call per horizon step.
+tensor, and the score function evaluates them with one dynamics call per horizon step.
 Actions live in the normalised action space ``[-1, 1]`` that SB3 uses for continuous actions.
 
 Planners hold no memory of their own: what carries over from one env step to the next (the warm

@@ -204,7 +204,7 @@ class ImaginedRollout:
         :param last: The last state ``(rows, obs_dim)`` (the start state when the horizon is 0).
         :return: ``(rows,)``.
         """
-        horizon, (rows, device) = len(reached), (last.shape[0], last.device)
+        horizon, rows, device = len(reached), last.shape[0], last.device
         rewards = ends = values = None
         if horizon > 0:
             flat_here, flat_moves, flat_reached = th.cat(here), th.cat(moves), th.cat(reached)
