@@ -276,6 +276,10 @@ def test_labelled_rows_build_their_algorithm_with_their_own_settings():
         (["--stop-at-threshold"], "--stop-at-threshold needs --threshold"),
         (["--seeds", "0"], "must be >= 1"),
         (["--algos", "td3", "mpcmfrl", "--resumable"], "--resumable supports the rows of ['dvpmc', 'sac', 'td3']"),
+        (
+            ["--algos", "dvpmc", "--algo-kwargs", '{"dvpmc": {"planner_kwargs": {"noise_std": 0.3}}}'],
+            "planner_kwargs={'noise_std': 0.3}: unknown keys ['noise_std']; 'cem' accepts",
+        ),
     ],
 )
 def test_bad_arguments_are_refused_before_any_training(argv, message, tmp_path, capsys):

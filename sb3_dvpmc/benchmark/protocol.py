@@ -4,6 +4,7 @@ one (algorithm, seed) with periodic deterministic evaluations, and timing its ac
 """
 
 import dataclasses
+import inspect
 import os
 import time
 from collections.abc import Iterator, Sequence
@@ -97,7 +98,28 @@ def hyperparams(row: str, env_id: str, overrides: dict[str, Any]) -> tuple[str, 
     settings = {**entry, **overrides}
     zoo.register()
     zoo.check_hyperparams_keys(ALGOS[name], env_id, settings, config, set(overrides), custom_flag="--algo-kwargs")
+    if ALGOS[name] == "dvpmc":
+        _check_dvpmc_planner(row, env_id, settings, config, overrides)
     return ALGOS[name], settings, config
+
+
+def _check_dvpmc_planner(row: str, env_id: str, settings: dict[str, Any], config: str, overrides: dict[str, Any]) -> None:
+    # An entry's planner_kwargs belong to its planner: a row that switches the planner (say to MPPI on
+    # HalfCheetah-v5, whose entry sets the CEM's init_std) must learn so before any run trains.
+    from sb3_dvpmc.dvpmc.dvpmc import DVPMC, dvpmc_planner_settings
+
+    defaults = inspect.signature(DVPMC).parameters
+    keys = ("planner", "horizon", "population_size", "n_elites", "n_iterations", "planner_kwargs")
+    acting = {key: settings.get(key, defaults[key].default) for key in keys}
+    if acting["planner_kwargs"] is not None and not isinstance(acting["planner_kwargs"], dict):
+        return  # a "dict(...)" string, evaluated when the Zoo builds the model, which checks it then
+    try:
+        dvpmc_planner_settings(acting)
+    except ValueError as error:
+        hint = ""
+        if "planner" in overrides and "planner_kwargs" not in overrides:
+            hint = f" (from the entry); a row that changes 'planner' gives the planner_kwargs of {acting['planner']!r} too"
+        raise ValueError(f"{row!r} on {env_id}, settings of {config} with --algo-kwargs: {error}{hint}") from error
 
 
 def env_kwargs(row: str, env_id: str, overrides: dict[str, Any]) -> dict[str, Any]:
