@@ -17,11 +17,13 @@ Pendulum-v1:
   learning_starts: 500
   horizon: 10
 
-# DVPMC's defaults (CEM, deterministic model) to 100k steps against SAC and TD3.
-# docs/benchmarks.md, "HalfCheetah-v5, 100k env steps: DVPMC against SAC and TD3"
+# DVPMC's defaults to 100k steps against SAC but the CEM's initial std, 0.5 (it wins here, not on Hopper or Walker2d).
+# docs/benchmarks.md, "At 100k env steps: the CEM's initial std 0.5 on HalfCheetah-v5, beside SAC"
 HalfCheetah-v5:
   policy: 'MlpPolicy'
   n_timesteps: !!float 1e5
+  planner_kwargs:
+    init_std: 0.5
 
 # DVPMC's defaults to 100k steps against SAC, the locomotion benchmark's budget.
 # docs/benchmarks.md, "Hopper-v5 at 100k env steps"

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from sb3_dvpmc.benchmark import protocol, runs, stats
-from sb3_dvpmc.benchmark.__main__ import main
+from sb3_dvpmc.benchmark.__main__ import main, parse_args
 from sb3_dvpmc.benchmark.report import plot, summarize
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -287,6 +287,19 @@ def test_bad_arguments_are_refused_before_any_training(argv, message, tmp_path, 
         main(["--env", "Pendulum-v1", "--out", str(tmp_path), *argv])
     assert message in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
+
+
+def test_a_row_that_changes_the_planner_needs_its_own_planner_kwargs(tmp_path, capsys):
+    # The HalfCheetah-v5 entry sets the CEM's init_std, which MPPI does not have.
+    argv = ["--env", "HalfCheetah-v5", "--out", str(tmp_path), "--algos", "dvpmc-mppi", "--algo-kwargs"]
+    with pytest.raises(SystemExit):
+        main([*argv, '{"dvpmc-mppi": {"planner": "mppi"}}'])
+    assert "unknown keys ['init_std']; 'mppi' accepts" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
+    given = parse_args([*argv, '{"dvpmc-mppi": {"planner": "mppi", "planner_kwargs": {"noise_std": 0.3}}}'])
+    assert protocol.hyperparams("dvpmc-mppi", "HalfCheetah-v5", given.algo_kwargs["dvpmc-mppi"])[1]["planner_kwargs"] == {
+        "noise_std": 0.3
+    }
 
 
 # ----------------------------------------------------------------------------- tiny end-to-end runs
