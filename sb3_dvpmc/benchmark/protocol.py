@@ -106,11 +106,10 @@ def hyperparams(row: str, env_id: str, overrides: dict[str, Any]) -> tuple[str, 
 def _check_dvpmc_planner(row: str, env_id: str, settings: dict[str, Any], config: str, overrides: dict[str, Any]) -> None:
     # An entry's planner_kwargs belong to its planner: a row that switches the planner (say to MPPI on
     # HalfCheetah-v5, whose entry sets the CEM's init_std) must learn so before any run trains.
-    from sb3_dvpmc.dvpmc.dvpmc import DVPMC, dvpmc_planner_settings
+    from sb3_dvpmc.dvpmc.dvpmc import ACTING_KEYS, DVPMC, dvpmc_planner_settings
 
     defaults = inspect.signature(DVPMC).parameters
-    keys = ("planner", "horizon", "population_size", "n_elites", "n_iterations", "planner_kwargs")
-    acting = {key: settings.get(key, defaults[key].default) for key in keys}
+    acting = {key: settings.get(key, defaults[key].default) for key in ACTING_KEYS}
     if acting["planner_kwargs"] is not None and not isinstance(acting["planner_kwargs"], dict):
         return  # a "dict(...)" string, evaluated when the Zoo builds the model, which checks it then
     try:

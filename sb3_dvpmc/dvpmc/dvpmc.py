@@ -47,6 +47,8 @@ SAC_KEYS = ("learning_rate", "tau", "ent_coef", "target_update_interval", "targe
 
 # DVPMC's own planner settings; each planner gets those it has (MPPI has no elites).
 _PLANNER_ARGS = ("horizon", "population_size", "n_elites", "n_iterations")
+#: The acting settings :func:`dvpmc_planner_settings` reads, as DVPMC's constructor names them.
+ACTING_KEYS = ("planner", *_PLANNER_ARGS, "planner_kwargs")
 
 
 def dvpmc_planner_settings(acting: dict[str, Any]) -> PlannerSettings:
