@@ -234,6 +234,15 @@ def test_goal_envs_get_the_yml_settings():
     assert dvpmc.gamma == 0.99  # --algo-kwargs overrides
 
 
+def test_a_rows_zoo_noise_keys_give_dvpmc_sb3s_action_noise():
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    model, _ = protocol.make_algo("dvpmc-noise", "Hopper-v5", 0, {"noise_type": "normal", "noise_std": 0.1})
+    assert isinstance(model.action_noise, NormalActionNoise)
+    np.testing.assert_array_equal(model.action_noise._sigma, np.full(3, 0.1))  # one std per action dimension
+    assert protocol.make_algo("dvpmc", "Hopper-v5", 0, {})[0].action_noise is None  # off without the keys
+
+
 def test_mpcmfrl_gets_rl_zoos_mujoco_settings_from_its_yml():
     from stable_baselines3.common.vec_env import VecNormalize
 

@@ -14,6 +14,7 @@ from stable_baselines3.common.callbacks import (
 )
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_dvpmc import DVPMC
@@ -378,6 +379,40 @@ def test_warm_start_dropped_when_an_episode_ends_during_learning():
         for env, length in enumerate((5, 7)):
             starts_fresh = step % length == 0
             assert bool((init[env] == 0).all()) == starts_fresh, (step, env)
+
+
+class ConstantNoise(ActionNoise):
+    """An action noise that always returns the same vector, so the perturbed action is known."""
+
+    def __init__(self, value: np.ndarray) -> None:
+        super().__init__()
+        self.value = value
+
+    def __call__(self) -> np.ndarray:
+        return self.value.copy()
+
+
+def test_action_noise_perturbs_the_planned_actions_in_the_normalised_space():
+    # The env's bounds are [-2, 2], so a missing scale or clip shows; the second dimension's noise
+    # pushes every action past the upper bound, where it must be clipped.
+    env = ToyEnv(action_space=gym.spaces.Box(-2.0, 2.0, (2,), np.float32))
+    noise = np.array([0.3, 5.0])
+    model = DVPMC("MlpPolicy", env, seed=0, action_noise=ConstantNoise(noise), **tiny_dvpmc_kwargs(learning_starts=0))
+    planned = []
+    original = model.policy.predict
+
+    def spy(*args, **kwargs):
+        action, state = original(*args, **kwargs)
+        planned.append(action.copy())
+        return action, state
+
+    model.policy.predict = spy  # type: ignore[method-assign]
+    model.learn(6)
+    stored = model.replay_buffer.actions[: model.replay_buffer.pos, 0]
+    expected = np.clip(np.concatenate(planned) / 2.0 + noise, -1.0, 1.0)
+    assert len(planned) == 6
+    np.testing.assert_allclose(stored, expected, atol=1e-6)
+    assert (stored[:, 1] == 1.0).all()
 
 
 def test_progress_bar_and_cpu_device():
