@@ -14,7 +14,7 @@ from stable_baselines3.common.callbacks import (
 )
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
-from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_dvpmc import DVPMC
@@ -381,23 +381,14 @@ def test_warm_start_dropped_when_an_episode_ends_during_learning():
             assert bool((init[env] == 0).all()) == starts_fresh, (step, env)
 
 
-class ConstantNoise(ActionNoise):
-    """An action noise that always returns the same vector, so the perturbed action is known."""
-
-    def __init__(self, value: np.ndarray) -> None:
-        super().__init__()
-        self.value = value
-
-    def __call__(self) -> np.ndarray:
-        return self.value.copy()
-
-
 def test_action_noise_perturbs_the_planned_actions_in_the_normalised_space():
     # The env's bounds are [-2, 2], so a missing scale or clip shows; the second dimension's noise
-    # pushes every action past the upper bound, where it must be clipped.
+    # pushes every action past the upper bound, where it must be clipped. SB3's Gaussian noise with
+    # a zero std is the constant ``noise``, so the perturbed action is known.
     env = ToyEnv(action_space=gym.spaces.Box(-2.0, 2.0, (2,), np.float32))
     noise = np.array([0.3, 5.0])
-    model = DVPMC("MlpPolicy", env, seed=0, action_noise=ConstantNoise(noise), **tiny_dvpmc_kwargs(learning_starts=0))
+    action_noise = NormalActionNoise(mean=noise, sigma=np.zeros(2))
+    model = DVPMC("MlpPolicy", env, seed=0, action_noise=action_noise, **tiny_dvpmc_kwargs(learning_starts=0))
     planned = []
     original = model.policy.predict
 
