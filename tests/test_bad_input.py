@@ -149,6 +149,11 @@ def test_n_step_buffer_with_another_gamma_is_rejected():
         ({"value_rollout_noise": -0.1}, r"value_rollout_noise=-0\.1: it must be a finite number >= 0"),
         ({"value_rollout_noise": float("nan")}, r"value_rollout_noise=nan"),
         ({"value_rollout_noise": True}, r"value_rollout_noise=True"),
+        ({"plan_noise_scale": -0.1}, r"plan_noise_scale=-0\.1: it must be a finite number >= 0"),
+        ({"plan_noise_scale": float("nan")}, r"plan_noise_scale=nan"),
+        ({"plan_noise_scale": True}, r"plan_noise_scale=True"),
+        ({"plan_noise_scale": 1.0, "planner": "mppi"}, r"plan_noise_scale=1\.0:.*'mppi' planner.*\['cem', 'icem'\]"),
+        ({"plan_noise_scale": 1.0, "planner": "random"}, r"plan_noise_scale=1\.0:.*'random' planner"),
         ({"value_expectile": 1.0}, r"value_expectile=1\.0: it must be a number in \(0, 1\)"),
         ({"value_expectile": 0.0}, r"value_expectile=0\.0"),
         ({"value_expectile": float("nan")}, r"value_expectile=nan"),
@@ -171,6 +176,15 @@ def test_n_step_buffer_with_another_gamma_is_rejected():
 def test_invalid_hyperparameters_are_rejected(kwargs, match):
     with pytest.raises(ValueError, match=r"Invalid DVPMC hyperparameter " + match):
         DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), **kwargs)
+
+
+def test_set_acting_refuses_a_planner_without_spread_under_plan_noise():
+    model = DVPMC("MlpPolicy", ToyEnv(BOX_OBS, BOX_ACT), plan_noise_scale=1.0, **tiny_dvpmc_kwargs())
+    with pytest.raises(ValueError, match=r"plan_noise_scale=1\.0:.*'mppi' planner"):
+        model.set_acting(planner="mppi")
+    assert model.planner == "cem" and model.policy.planner.settings.name == "cem"  # nothing changed
+    model.set_acting(planner="icem")  # a planner with a spread is accepted
+    assert model.policy.planner.settings.name == "icem"
 
 
 def test_invalid_planner_setting_is_rejected():

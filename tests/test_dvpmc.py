@@ -463,6 +463,58 @@ def test_ensemble_dvpmc_learns_predicts_and_round_trips(tmp_path):
     assert predictions.shape == (4, 2, 4) and np.all(np.isfinite(predictions))
 
 
+@pytest.mark.parametrize("planner", ["cem", "icem"])
+def test_plan_noise_adds_the_planners_spread_to_training_actions_only(planner, monkeypatch):
+    # A unit "standard normal" draw makes the perturbation the scaled spread itself, so a missing
+    # scale, unit conversion or clip shows; evaluation-time predict() stays the planned action.
+    env = ToyEnv(action_space=gym.spaces.Box(-2.0, 2.0, (2,), np.float32))
+    model = DVPMC("MlpPolicy", env, seed=0, planner=planner, plan_noise_scale=3.0, **tiny_dvpmc_kwargs(learning_starts=0))
+    planned, stds = [], []
+    original = model.policy.predict
+
+    def spy(*args, **kwargs):
+        action, state = original(*args, **kwargs)
+        planned.append(action.copy())
+        stds.append(model.policy.planned_std(state))
+        return action, state
+
+    model.policy.predict = spy  # type: ignore[method-assign]
+    monkeypatch.setattr(np.random, "standard_normal", lambda shape: np.ones(shape))
+    model.learn(6)
+    std = np.concatenate(stds)
+    min_std = model.policy.planner.settings.min_std
+    assert std.shape == (6, 2) and np.all(std >= min_std - 1e-6) and np.all(std <= 1.0)
+    stored = model.replay_buffer.actions[: model.replay_buffer.pos, 0]
+    np.testing.assert_allclose(stored, np.clip(np.concatenate(planned) / 2.0 + 3.0 * std, -1.0, 1.0), atol=1e-6)
+    assert not np.allclose(stored, np.concatenate(planned) / 2.0)
+
+
+def test_planned_std_needs_a_planner_with_spread_and_its_state():
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_dvpmc_kwargs())
+    obs = np.zeros((2, 3), np.float32)
+    _, state = model.predict(obs, deterministic=True)
+    assert model.policy.planned_std(state).shape == (2, 1)
+    with pytest.raises(ValueError, match="needs the state that predict"):
+        model.policy.planned_std(None)
+    model.set_acting(planner="mppi")
+    _, state = model.predict(obs, deterministic=True)
+    with pytest.raises(ValueError, match="'mppi' planner refits no spread"):
+        model.policy.planned_std(state)
+
+
+@pytest.mark.parametrize("planner", ["cem", "icem", "mppi", "random"])
+def test_the_state_keeps_each_memory_entry_in_its_place(planner):
+    # SB3's state is a tuple in the planner's memory order: a mix-up would silently drop the warm start.
+    model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, planner=planner, **tiny_dvpmc_kwargs())
+    obs = np.zeros((2, 3), np.float32)
+    _, state = model.predict(obs, deterministic=True)
+    _, state = model.predict(obs, state=state, deterministic=True)
+    initial = model.policy.planner.initial_memory(2)
+    memory = model.policy.memory_from_state(state, 2)
+    assert memory is not None and list(memory) == list(initial)
+    assert all(memory[key].shape == initial[key].shape for key in initial)
+
+
 def test_a_memory_of_another_planner_starts_afresh():
     model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_dvpmc_kwargs())
     obs = np.zeros((2, 3), np.float32)

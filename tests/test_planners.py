@@ -64,7 +64,7 @@ def test_cem_finds_interior_optimum():
     planner = make_cem()
     action, memory = planner.plan(th.zeros(1, 4), quadratic_score(target), generator=seeded())
     assert action.shape == (1, 2)
-    assert set(memory) == {"plan"} and memory["plan"].shape == (1, 3, 2)
+    assert set(memory) == {"plan", "action_std"} and memory["plan"].shape == (1, 3, 2)
     th.testing.assert_close(action[0], target, atol=0.05, rtol=0.0)
 
 
@@ -222,8 +222,9 @@ def test_current_mean_is_always_a_candidate():
 def test_initial_memory_is_zero_and_is_the_start_without_memory(name):
     planner = small_planner(name, population_size=30)
     memory = planner.initial_memory(4)
-    expected_keys = {"plan", "elites"} if name == "icem" else {"plan"}
-    assert set(memory) == expected_keys
+    expected_keys = {"plan", "action_std", "elites"} if name == "icem" else {"plan", "action_std"}
+    assert set(memory) == (expected_keys if planner.adapts_spread else {"plan"})
+    assert planner.adapts_spread == (name in ("cem", "icem"))
     assert memory["plan"].shape == (4, 3, 2)
     if name == "icem":
         assert memory["elites"].shape == (4, planner.settings.n_keep, 3, 2)
@@ -433,9 +434,9 @@ def test_planner_respects_bounds_always(name):
         assert th.all(action >= -1.0) and th.all(action <= 1.0)
     candidates = th.cat([population.flatten() for population in seen])  # iCEM's populations shrink
     assert th.all(candidates >= -1.0) and th.all(candidates <= 1.0)
-    assert set(memory) == ({"plan", "elites"} if name == "icem" else {"plan"})
-    for value in memory.values():
-        assert th.all(value >= -1.0) and th.all(value <= 1.0)
+    assert set(memory) == ({"plan", "action_std", "elites"} if name == "icem" else {"plan"})
+    for key in ("plan", "elites") if name == "icem" else ("plan",):  # action sequences; action_std is a spread
+        assert th.all(memory[key] >= -1.0) and th.all(memory[key] <= 1.0)
 
 
 @pytest.mark.parametrize("name", sorted(SAMPLING_PLANNERS))
@@ -607,7 +608,7 @@ def test_icem_keeps_elites_within_and_across_env_steps():
     samples, scores = score.seen[-1]
     best = th.gather(samples, 1, scores.topk(3, dim=1).indices[:, :, None, None].expand(-1, -1, 3, 2))
     shifted = th.cat([best[:, :, 1:], th.zeros(2, 3, 1, 2)], dim=2)
-    assert set(memory) == {"plan", "elites"}
+    assert set(memory) == {"plan", "action_std", "elites"}
     assert th.equal(memory["elites"], shifted)
     # ... and are candidates of the first iteration of the next step.
     score.seen.clear()
@@ -861,3 +862,43 @@ def test_planner_settings_fit_per_dimension_settings():
         planner_settings("pets")
     assert ICEMSettings().noise_beta == 2.0
     assert planner_settings("icem").noise_beta == 2.0
+
+
+@pytest.mark.parametrize("name", ["cem", "icem"])
+def test_action_std_is_the_final_refitted_spread_of_the_first_action(name):
+    # Replay the refits from the scored populations: the memory's spread is the last one, first step.
+    if name == "cem":
+        planner: CEMPlanner | ICEMPlanner = make_cem(n_iterations=3, smoothing=0.3, min_std=0.05)
+    else:
+        planner = ICEMPlanner(2, ICEMSettings(horizon=3, population_size=40, n_elites=6, n_iterations=3, smoothing=0.3))
+    score = RecordingScore(INSIDE_TARGETS)
+    _, memory = planner.plan(th.zeros(2, 1), score, generator=seeded())
+    s = planner.settings
+    std = th.full((2, 3, 2), s.init_std)
+    for samples, scores in score.seen:
+        elites = th.gather(samples, 1, scores.topk(s.n_elites, dim=1).indices[:, :, None, None].expand(-1, -1, 3, 2))
+        std = (s.smoothing * std + (1.0 - s.smoothing) * elites.std(dim=1, unbiased=False)).clamp(min=s.min_std)
+    assert memory["action_std"].shape == (2, 2)
+    th.testing.assert_close(memory["action_std"], std[:, 0], atol=1e-6, rtol=0.0)
+    # A sharp optimum narrows the spread; scores that ignore the actions leave the samples' own spread.
+    noise = seeded(5)
+
+    def blind_score(obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        return th.rand(actions.shape[:2], generator=noise)
+
+    _, blind = planner.plan(th.zeros(2, 1), blind_score, generator=seeded())
+    assert th.all(memory["action_std"] < blind["action_std"])
+
+
+@pytest.mark.parametrize("name", ["cem", "icem"])
+def test_a_memory_without_action_std_plans_as_one_with_any(name):
+    # The spread is an output: whatever is passed in for it changes nothing, and it may be left out.
+    planner = small_planner(name)
+    score = per_env_quadratic(INSIDE_TARGETS)
+    _, memory = planner.plan(th.zeros(2, 1), score, generator=seeded(0))
+    without = {key: value for key, value in memory.items() if key != "action_std"}
+    odd = dict(memory, action_std=th.full_like(memory["action_std"], 7.0))
+    action, new = planner.plan(th.zeros(2, 1), score, without, generator=seeded(1))
+    other, other_new = planner.plan(th.zeros(2, 1), score, odd, generator=seeded(1))
+    assert th.equal(action, other)
+    assert all(th.equal(new[key], other_new[key]) for key in new)

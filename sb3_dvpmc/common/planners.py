@@ -283,6 +283,12 @@ class BasePlanner(ABC):
 
     settings: PlannerSettings
 
+    #: Whether the planner refits a sampling spread. Then its memory also holds ``"action_std"``,
+    #: ``(n_envs, action_dim)``: the final standard deviation of the first action of the plan it just
+    #: made (zeros before the first plan). It is an output for exploration, never read back by the
+    #: planner, so a memory without it (``{"plan": ...}``) is accepted.
+    adapts_spread: ClassVar[bool] = False
+
     def __init__(self, action_dim: int, settings: PlannerSettings) -> None:
         settings.check_action_dim(action_dim)
         self.action_dim = action_dim
@@ -308,7 +314,10 @@ class BasePlanner(ABC):
 
     def initial_memory(self, n_envs: int, device: th.device | str = "cpu") -> PlannerMemory:
         """The memory of envs at the start of an episode: a zero plan (the centre of the bounds)."""
-        return {"plan": th.zeros(n_envs, self.horizon, self.action_dim, device=device)}
+        memory = {"plan": th.zeros(n_envs, self.horizon, self.action_dim, device=device)}
+        if self.adapts_spread:
+            memory["action_std"] = th.zeros(n_envs, self.action_dim, device=device)
+        return memory
 
     def _check_proposals(self, proposals: Any, obs: th.Tensor) -> th.Tensor:
         n_envs = obs.shape[0]
@@ -338,6 +347,8 @@ class BasePlanner(ABC):
         checked = {}
         for key, initial in fresh.items():
             value = memory.get(key)
+            if value is None and key == "action_std":
+                value = initial  # an output only: nothing to warm-start from
             if value is None:
                 raise ValueError(f"The planner memory has no {key!r}; pass the state that predict() returned, or None")
             if value.shape[0] != obs.shape[0]:
@@ -453,6 +464,7 @@ class CEMPlanner(BasePlanner):
     """
 
     settings: CEMSettings
+    adapts_spread = True
 
     def _optimize(
         self,
@@ -477,7 +489,7 @@ class CEMPlanner(BasePlanner):
             elites = th.gather(samples, 1, elite_idx[:, :, None, None].expand(-1, -1, self.horizon, self.action_dim))
             mean = s.smoothing * mean + (1.0 - s.smoothing) * elites.mean(dim=1)
             std = (s.smoothing * std + (1.0 - s.smoothing) * elites.std(dim=1, unbiased=False)).clamp(min=s.min_std)
-        return mean, {}
+        return mean, {"action_std": std[:, 0]}
 
 
 class MPPIPlanner(BasePlanner):
@@ -632,9 +644,10 @@ class ICEMPlanner(BasePlanner):
     """
 
     settings: ICEMSettings
+    adapts_spread = True
 
     def initial_memory(self, n_envs: int, device: th.device | str = "cpu") -> PlannerMemory:
-        memory = super().initial_memory(n_envs, device)
+        memory = super().initial_memory(n_envs, device)  # "plan", "action_std": the order of plan()'s memory
         memory["elites"] = th.zeros(n_envs, self.settings.n_keep, self.horizon, self.action_dim, device=device)
         return memory
 
@@ -678,7 +691,7 @@ class ICEMPlanner(BasePlanner):
             std = (s.smoothing * std + (1.0 - s.smoothing) * elites.std(dim=1, unbiased=False)).clamp(min=s.min_std)
             kept = elites[:, : s.n_keep]
         # The kept elites, shifted by one step, are candidates of the first iteration of the next step.
-        return best, {"elites": shift(kept, dim=2)}
+        return best, {"action_std": std[:, 0], "elites": shift(kept, dim=2)}
 
 
 PLANNERS: dict[str, type[BasePlanner]] = {

@@ -25,7 +25,7 @@ from sb3_dvpmc.common.ensemble import check_ensemble_settings
 from sb3_dvpmc.common.goals import GoalReward, check_goal_env, check_goal_spaces, flatten_goal_obs, is_goal_based
 from sb3_dvpmc.common.model_fitting import fit_transition_models, validation_split
 from sb3_dvpmc.common.models import check_value_ensemble, expectile_loss
-from sb3_dvpmc.common.planners import PLANNER_SETTINGS, PlannerSettings, planner_settings
+from sb3_dvpmc.common.planners import PLANNER_SETTINGS, PLANNERS, PlannerSettings, planner_settings
 from sb3_dvpmc.common.prior import PRIOR_OBJECTIVES, fit_prior, fit_prior_through_model
 from sb3_dvpmc.common.rollout import OBJECTIVES, TransitionFn
 from sb3_dvpmc.common.utils import (
@@ -49,6 +49,20 @@ SAC_KEYS = ("learning_rate", "tau", "ent_coef", "target_update_interval", "targe
 _PLANNER_ARGS = ("horizon", "population_size", "n_elites", "n_iterations")
 #: The acting settings :func:`dvpmc_planner_settings` reads, as DVPMC's constructor names them.
 ACTING_KEYS = ("planner", *_PLANNER_ARGS, "planner_kwargs")
+
+
+def check_plan_noise(plan_noise_scale: float, settings: PlannerSettings) -> None:
+    """
+    Refuse noise from the planner's spread with a planner that has none.
+
+    :raises ValueError: ``plan_noise_scale > 0`` with a planner that does not refit a spread.
+    """
+    if plan_noise_scale > 0 and not PLANNERS[settings.name].adapts_spread:
+        spread = sorted(name for name, planner in PLANNERS.items() if planner.adapts_spread)
+        raise ValueError(
+            f"Invalid DVPMC hyperparameter plan_noise_scale={plan_noise_scale!r}: it scales the planner's refitted "
+            f"spread, which the {settings.name!r} planner does not have; use planner in {spread}, or action_noise"
+        )
 
 
 def dvpmc_planner_settings(acting: dict[str, Any]) -> PlannerSettings:
@@ -115,6 +129,14 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
     :param train_freq: Update the value model every ``train_freq`` steps (int or ``(n, "step"|"episode")``).
     :param gradient_steps: TD updates per training round (``-1``: as many as env steps collected).
     :param action_noise: Optional exploration noise added to the planner's action.
+    :param plan_noise_scale: Exploration from the planner's own spread: while training, each planned
+        action gets Gaussian noise of ``plan_noise_scale`` times the planner's final standard deviation
+        of that action (per dimension, in units of the normalised action range ``[-1, 1]``), clipped to
+        the bounds, as TD-MPC2 explores (Hansen, Su & Wang, "TD-MPC2: Scalable, Robust World Models
+        for Continuous Control", ICLR 2024, https://arxiv.org/abs/2310.16828, in its code,
+        https://github.com/nicklashansen/tdmpc2). ``0``: no such
+        noise. It needs a planner that refits its spread (``"cem"`` or ``"icem"``); evaluation and
+        ``predict`` never add it.
     :param replay_buffer_class: Replay buffer class (``None``: SB3's ``ReplayBuffer``; SB3's
         ``HerReplayBuffer`` for goal-based tasks).
     :param replay_buffer_kwargs: Keyword arguments of the replay buffer.
@@ -266,6 +288,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         train_freq: int | tuple[int, str] = 1,
         gradient_steps: int = 2,
         action_noise: ActionNoise | None = None,
+        plan_noise_scale: float = 0.0,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         optimize_memory_usage: bool = False,
@@ -326,6 +349,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             value_expectile=value_expectile,
             value_learner=value_learner,
             sac_kwargs=sac_kwargs,
+            plan_noise_scale=plan_noise_scale,
             value_layer_norm=(policy_kwargs or {}).get("value_layer_norm", False),
         )
         acting = dict(
@@ -336,7 +360,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             n_iterations=n_iterations,
             planner_kwargs=dict(planner_kwargs or {}),
         )
-        dvpmc_planner_settings(acting)  # fails here, before any env is built
+        check_plan_noise(plan_noise_scale, dvpmc_planner_settings(acting))  # fails here, before any env is built
         try:
             ensemble_settings = check_ensemble_settings(dynamics_model, ensemble_kwargs)
         except ValueError as error:
@@ -439,6 +463,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         self.value_expansion = int(value_expansion)
         self.value_rollout_steps = int(value_rollout_steps)
         self.value_rollout_noise = float(value_rollout_noise)
+        self.plan_noise_scale = float(plan_noise_scale)
         self.value_expectile = float(value_expectile)
         self.value_learner = value_learner
         self.sac_kwargs = dict(sac_kwargs or {})
@@ -498,6 +523,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             raise bad("value_expansion", "it needs the policy prior, whose actions it imagines: set prior_fraction > 0")
         if not is_finite_number(params["value_rollout_noise"]) or params["value_rollout_noise"] < 0:
             raise bad("value_rollout_noise", "it must be a finite number >= 0")
+        if not is_finite_number(params["plan_noise_scale"]) or params["plan_noise_scale"] < 0:
+            raise bad("plan_noise_scale", "it must be a finite number >= 0 (0: no noise from the planner's spread)")
         if not is_finite_number(params["value_expectile"]) or not 0.0 < params["value_expectile"] < 1.0:
             raise bad("value_expectile", "it must be a number in (0, 1) (0.5: the mean squared error)")
         if params["value_expectile"] != 0.5 and params["objective"] == "reward":
@@ -632,7 +659,9 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         return sac
 
     def _apply_acting(self, acting: dict[str, Any]) -> None:
-        self.policy.set_planner(dvpmc_planner_settings(acting))
+        settings = dvpmc_planner_settings(acting)
+        check_plan_noise(self.plan_noise_scale, settings)
+        self.policy.set_planner(settings)
         self._planner_state = None  # the training memory was made for the old settings
 
     def _attach_goal_reward(self) -> None:
@@ -674,6 +703,10 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         self._planning_time += time.perf_counter() - start
         self._planning_calls += 1
         scaled = self.policy.scale_action(unscaled)
+        if self.plan_noise_scale > 0:
+            std = self.policy.planned_std(self._planner_state)
+            # NumPy's global generator, as SB3's action noise: set_random_seed seeds it.
+            scaled = np.clip(scaled + self.plan_noise_scale * std * np.random.standard_normal(std.shape), -1, 1)
         if action_noise is not None:
             scaled = np.clip(scaled + action_noise(), -1, 1)
         return self.policy.unscale_action(scaled), scaled

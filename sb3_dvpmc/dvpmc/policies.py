@@ -424,6 +424,20 @@ class DVPMCPolicy(BasePolicy):
         arrays = zip(keys, state, strict=True)
         return {key: th.as_tensor(np.asarray(value), dtype=th.float32, device=self.device) for key, value in arrays}
 
+    def planned_std(self, state: PlannerState | None) -> np.ndarray:
+        """
+        The planner's final standard deviation of each env's last planned action, ``(n_envs, action_dim)``
+        in units of the normalised action range, from the ``state`` that ``predict()`` returned.
+
+        :raises ValueError: The planner refits no spread (see ``BasePlanner.adapts_spread``), or there is no plan yet.
+        """
+        keys = list(self.planner.initial_memory(1))
+        if "action_std" not in keys:
+            raise ValueError(f"The {self.planner.settings.name!r} planner refits no spread (its memory has no 'action_std')")
+        if not isinstance(state, tuple) or len(state) != len(keys):
+            raise ValueError("planned_std() needs the state that predict() just returned with this planner")
+        return np.asarray(state[keys.index("action_std")], dtype=np.float32)
+
     @staticmethod
     def memory_to_state(memory: PlannerMemory) -> PlannerState:
         """The planner memory as SB3's ``state``: a tuple of numpy arrays."""
