@@ -487,6 +487,8 @@ def test_plan_noise_adds_the_planners_spread_to_training_actions_only(planner, m
     stored = model.replay_buffer.actions[: model.replay_buffer.pos, 0]
     np.testing.assert_allclose(stored, np.clip(np.concatenate(planned) / 2.0 + 3.0 * std, -1.0, 1.0), atol=1e-6)
     assert not np.allclose(stored, np.concatenate(planned) / 2.0)
+    # The logger reports the mean noise std over the planned steps (in the normalised range).
+    assert model.logger.name_to_value["train/plan_noise_std"] == pytest.approx(3.0 * std.mean(), rel=1e-5)
 
 
 def test_planned_std_needs_a_planner_with_spread_and_its_state():

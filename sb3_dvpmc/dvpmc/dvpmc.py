@@ -476,6 +476,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         self._n_skipped_updates = 0
         self._planning_time = 0.0
         self._planning_calls = 0
+        self._plan_noise_std_sum = 0.0  # the mean training noise std of plan_noise_scale, for the logger
         #: The planner memory of the training envs (SB3's ``state`` of the rollout's ``predict`` calls).
         self._planner_state: PlannerState | None = None
 
@@ -704,9 +705,10 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         self._planning_calls += 1
         scaled = self.policy.scale_action(unscaled)
         if self.plan_noise_scale > 0:
-            std = self.policy.planned_std(self._planner_state)
+            std = self.plan_noise_scale * self.policy.planned_std(self._planner_state)
+            self._plan_noise_std_sum += float(std.mean())
             # NumPy's global generator, as SB3's action noise: set_random_seed seeds it.
-            scaled = np.clip(scaled + self.plan_noise_scale * std * np.random.standard_normal(std.shape), -1, 1)
+            scaled = np.clip(scaled + std * np.random.standard_normal(std.shape), -1, 1)
         if action_noise is not None:
             scaled = np.clip(scaled + action_noise(), -1, 1)
         return self.policy.unscale_action(scaled), scaled
@@ -907,6 +909,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             self.fit_models()
         if self._planning_calls:
             self.logger.record("time/planning_ms", 1000.0 * self._planning_time / self._planning_calls)
+            if self.plan_noise_scale > 0:
+                self.logger.record("train/plan_noise_std", self._plan_noise_std_sum / self._planning_calls)
         if self.objective == "reward":
             return  # no value in the score: nothing to learn by TD
         if self._sac is not None:
