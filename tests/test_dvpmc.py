@@ -217,7 +217,7 @@ def test_other_planners_learn_predict_and_save(planner, planner_kwargs, tmp_path
     assert loaded.planner == planner and loaded.planner_kwargs == planner_kwargs
     assert loaded.policy.planner.settings == model.policy.planner.settings
     # The training envs' planner memory is saved with the model (iCEM's kept elites too).
-    assert model._planner_state is not None and len(model._planner_state) == (2 if planner == "icem" else 1)
+    assert model._planner_state is not None and len(model._planner_state) == {"icem": 3, "mppi": 1}[planner]
     assert all(np.array_equal(a, b) for a, b in zip(model._planner_state, loaded._planner_state, strict=True))
     state = loaded_state = None
     for _ in range(2):  # the same deterministic actions, also as the warm start (and iCEM's elites) evolve

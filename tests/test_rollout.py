@@ -372,7 +372,8 @@ def test_planning_a_batch_gives_each_env_its_own_plan():
 
     batch_actions, state = policy.predict(obs, deterministic=True)
     assert batch_actions.shape == (3, 2)
-    assert isinstance(state, tuple) and len(state) == 1 and state[0].shape == (3, 2, 2)  # the warm start of each env
+    assert isinstance(state, tuple) and len(state) == 2 and state[0].shape == (3, 2, 2)  # the warm start of each env
+    assert state[1].shape == (3, 2)  # and the CEM's spread of each env's action
     alone = []
     for i in range(3):
         action, _ = policy.predict(obs[i : i + 1], state=None, deterministic=True)  # each env alone starts afresh
