@@ -431,9 +431,9 @@ class DVPMCPolicy(BasePolicy):
 
         :raises ValueError: The planner refits no spread (see ``BasePlanner.adapts_spread``), or there is no plan yet.
         """
-        keys = list(self.planner.initial_memory(1))
-        if "action_std" not in keys:
+        if not self.planner.adapts_spread:
             raise ValueError(f"The {self.planner.settings.name!r} planner refits no spread (its memory has no 'action_std')")
+        keys = list(self.planner.initial_memory(1))
         if not isinstance(state, tuple) or len(state) != len(keys):
             raise ValueError("planned_std() needs the state that predict() just returned with this planner")
         return np.asarray(state[keys.index("action_std")], dtype=np.float32)
