@@ -414,6 +414,36 @@ def _nan_to_worst(scores: th.Tensor) -> th.Tensor:
     return th.nan_to_num(scores, nan=-th.inf, posinf=-th.inf)
 
 
+def _gaussian_candidates(
+    mean: th.Tensor,
+    std: th.Tensor,
+    population_size: int,
+    generator: th.Generator | None,
+    proposals: th.Tensor | None,
+) -> th.Tensor:
+    # ``population_size`` sequences ``mean + std * N(0, 1)`` clipped to the bounds, with the mean as
+    # candidate 0 and the proposals (if any) next, in place of as many random samples.
+    shape = (mean.shape[0], population_size, *mean.shape[1:])
+    noise = th.randn(shape, device=mean.device, generator=generator)
+    samples = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1.0, 1.0)
+    samples[:, 0] = mean
+    if proposals is not None:
+        samples[:, 1 : 1 + proposals.shape[1]] = proposals
+    return samples
+
+
+def _refit_to_elites(
+    samples: th.Tensor, scores: th.Tensor, mean: th.Tensor, std: th.Tensor, settings: CEMSettings
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    # The cross-entropy step of CEM and iCEM: the ``n_elites`` best samples (best first, with their
+    # scores), and mean and std refitted to them with momentum ``smoothing``, std at least ``min_std``.
+    top = scores.topk(settings.n_elites, dim=1)
+    elites = th.gather(samples, 1, top.indices[:, :, None, None].expand(-1, -1, *samples.shape[2:]))
+    mean = settings.smoothing * mean + (1.0 - settings.smoothing) * elites.mean(dim=1)
+    std = settings.smoothing * std + (1.0 - settings.smoothing) * elites.std(dim=1, unbiased=False)
+    return elites, top.values, mean, std.clamp(min=settings.min_std)
+
+
 class RandomShootingPlanner(BasePlanner):
     """
     Random shooting: ``population_size`` action sequences drawn uniformly from the action bounds,
@@ -477,18 +507,9 @@ class CEMPlanner(BasePlanner):
         s = self.settings
         mean = memory["plan"]
         std = th.full_like(mean, s.init_std)
-        shape = (obs.shape[0], s.population_size, self.horizon, self.action_dim)
         for _ in range(s.n_iterations):
-            noise = th.randn(shape, device=obs.device, generator=generator)
-            samples = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1.0, 1.0)
-            samples[:, 0] = mean
-            if proposals is not None:
-                samples[:, 1 : 1 + proposals.shape[1]] = proposals
-            scores = _nan_to_worst(score_fn(obs, samples))
-            elite_idx = scores.topk(s.n_elites, dim=1).indices
-            elites = th.gather(samples, 1, elite_idx[:, :, None, None].expand(-1, -1, self.horizon, self.action_dim))
-            mean = s.smoothing * mean + (1.0 - s.smoothing) * elites.mean(dim=1)
-            std = (s.smoothing * std + (1.0 - s.smoothing) * elites.std(dim=1, unbiased=False)).clamp(min=s.min_std)
+            samples = _gaussian_candidates(mean, std, s.population_size, generator, proposals)
+            _, _, mean, std = _refit_to_elites(samples, _nan_to_worst(score_fn(obs, samples)), mean, std, s)
         return mean, {"action_std": std[:, 0]}
 
 
@@ -550,13 +571,8 @@ class MPPIPlanner(BasePlanner):
         s = self.settings
         mean = memory["plan"]
         std = th.as_tensor(s.stds(), dtype=mean.dtype, device=mean.device).expand(self.action_dim)
-        shape = (obs.shape[0], s.population_size, self.horizon, self.action_dim)
         for _ in range(s.n_iterations):
-            noise = th.randn(shape, device=obs.device, generator=generator)
-            samples = (mean.unsqueeze(1) + std * noise).clamp(-1.0, 1.0)
-            samples[:, 0] = mean
-            if proposals is not None:
-                samples[:, 1 : 1 + proposals.shape[1]] = proposals
+            samples = _gaussian_candidates(mean, std.expand_as(mean), s.population_size, generator, proposals)
             weights = self.weights(score_fn(obs, samples), s.temperature)
             mean = s.smoothing * mean + (1.0 - s.smoothing) * (weights[:, :, None, None] * samples).sum(dim=1)
         return mean, {}
@@ -681,14 +697,10 @@ class ICEMPlanner(BasePlanner):
             noise = coloured_noise(s.noise_beta, (n_envs, n_random, action_dim, horizon), generator, obs.device)
             random = (mean.unsqueeze(1) + std.unsqueeze(1) * noise.transpose(-1, -2)).clamp(-1.0, 1.0)
             samples = th.cat([*extras, random], dim=1)
-            scores = _nan_to_worst(score_fn(obs, samples))
-            top = scores.topk(s.n_elites, dim=1)
-            elites = th.gather(samples, 1, top.indices[:, :, None, None].expand(-1, -1, horizon, action_dim))
-            improved = top.values[:, 0] > best_score
+            elites, elite_scores, mean, std = _refit_to_elites(samples, _nan_to_worst(score_fn(obs, samples)), mean, std, s)
+            improved = elite_scores[:, 0] > best_score
             best = th.where(improved[:, None, None], elites[:, 0], best)
-            best_score = th.where(improved, top.values[:, 0], best_score)
-            mean = s.smoothing * mean + (1.0 - s.smoothing) * elites.mean(dim=1)
-            std = (s.smoothing * std + (1.0 - s.smoothing) * elites.std(dim=1, unbiased=False)).clamp(min=s.min_std)
+            best_score = th.where(improved, elite_scores[:, 0], best_score)
             kept = elites[:, : s.n_keep]
         # The kept elites, shifted by one step, are candidates of the first iteration of the next step.
         return best, {"action_std": std[:, 0], "elites": shift(kept, dim=2)}
