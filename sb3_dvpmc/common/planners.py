@@ -436,8 +436,9 @@ def _refit_to_elites(
     samples: th.Tensor, scores: th.Tensor, mean: th.Tensor, std: th.Tensor, settings: CEMSettings
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
     # The cross-entropy step of CEM and iCEM: the ``n_elites`` best samples (best first, with their
-    # scores), and mean and std refitted to them with momentum ``smoothing``, std at least ``min_std``.
-    top = scores.topk(settings.n_elites, dim=1)
+    # scores; non-finite ones count as worst), and mean and std refitted to them with momentum
+    # ``smoothing``, std at least ``min_std``.
+    top = _nan_to_worst(scores).topk(settings.n_elites, dim=1)
     elites = th.gather(samples, 1, top.indices[:, :, None, None].expand(-1, -1, *samples.shape[2:]))
     mean = settings.smoothing * mean + (1.0 - settings.smoothing) * elites.mean(dim=1)
     std = settings.smoothing * std + (1.0 - settings.smoothing) * elites.std(dim=1, unbiased=False)
@@ -509,7 +510,7 @@ class CEMPlanner(BasePlanner):
         std = th.full_like(mean, s.init_std)
         for _ in range(s.n_iterations):
             samples = _gaussian_candidates(mean, std, s.population_size, generator, proposals)
-            _, _, mean, std = _refit_to_elites(samples, _nan_to_worst(score_fn(obs, samples)), mean, std, s)
+            _, _, mean, std = _refit_to_elites(samples, score_fn(obs, samples), mean, std, s)
         return mean, {"action_std": std[:, 0]}
 
 
@@ -697,7 +698,7 @@ class ICEMPlanner(BasePlanner):
             noise = coloured_noise(s.noise_beta, (n_envs, n_random, action_dim, horizon), generator, obs.device)
             random = (mean.unsqueeze(1) + std.unsqueeze(1) * noise.transpose(-1, -2)).clamp(-1.0, 1.0)
             samples = th.cat([*extras, random], dim=1)
-            elites, elite_scores, mean, std = _refit_to_elites(samples, _nan_to_worst(score_fn(obs, samples)), mean, std, s)
+            elites, elite_scores, mean, std = _refit_to_elites(samples, score_fn(obs, samples), mean, std, s)
             improved = elite_scores[:, 0] > best_score
             best = th.where(improved[:, None, None], elites[:, 0], best)
             best_score = th.where(improved, elite_scores[:, 0], best_score)
