@@ -82,9 +82,10 @@ def test_value_expansion_on_goal_based_tasks_is_rejected():
         )
 
 
-def test_value_rollouts_on_goal_based_tasks_are_rejected():
-    with pytest.raises(ValueError, match=r"value_rollout_steps is supported for Box observations only"):
-        DVPMC("MultiInputPolicy", PointGoalEnv(), replay_buffer_class=HerReplayBuffer, value_rollout_steps=3)
+@pytest.mark.parametrize("name", ["value_rollout_steps", "value_improvement_samples"])
+def test_imagined_value_targets_on_goal_based_tasks_are_rejected(name):
+    with pytest.raises(ValueError, match=rf"{name} is supported for Box observations only"):
+        DVPMC("MultiInputPolicy", PointGoalEnv(), replay_buffer_class=HerReplayBuffer, **{name: 3})
 
 
 @pytest.mark.parametrize("setting", [{"value_learner": "sac"}, {"actor_critic_kwargs": {"net_arch": [8]}}])
@@ -149,6 +150,11 @@ def test_n_step_buffer_with_another_gamma_is_rejected():
         ({"value_rollout_noise": -0.1}, r"value_rollout_noise=-0\.1: it must be a finite number >= 0"),
         ({"value_rollout_noise": float("nan")}, r"value_rollout_noise=nan"),
         ({"value_rollout_noise": True}, r"value_rollout_noise=True"),
+        ({"value_improvement_samples": -1}, r"value_improvement_samples=-1: it must be an integer >= 0"),
+        ({"value_improvement_samples": 4.0}, r"value_improvement_samples=4\.0: it must be an integer"),
+        ({"value_improvement_samples": 4, "objective": "value"}, r"value_improvement_samples=4.*objective='reward_value'"),
+        ({"value_improvement_noise": -0.1}, r"value_improvement_noise=-0\.1: it must be a finite number >= 0"),
+        ({"value_improvement_noise": float("inf")}, r"value_improvement_noise=inf"),
         ({"plan_noise_scale": -0.1}, r"plan_noise_scale=-0\.1: it must be a finite number >= 0"),
         ({"plan_noise_scale": float("nan")}, r"plan_noise_scale=nan"),
         ({"plan_noise_scale": True}, r"plan_noise_scale=True"),
@@ -164,6 +170,7 @@ def test_n_step_buffer_with_another_gamma_is_rejected():
         ({"value_learner": "sac", "n_values": 3}, r"n_values=3: it shapes the TD-learned value model"),
         ({"value_learner": "sac", "value_expectile": 0.7}, r"value_expectile=0\.7: it shapes the TD-learned value"),
         ({"value_learner": "sac", "value_rollout_steps": 3}, r"value_rollout_steps=3: it shapes the TD-learned value"),
+        ({"value_learner": "sac", "value_improvement_samples": 4}, r"value_improvement_samples=4: it shapes the TD-learned"),
         (
             {"value_learner": "sac", "policy_kwargs": {"value_layer_norm": True}},
             r"value_layer_norm=True: it shapes the TD-learned value",

@@ -573,3 +573,68 @@ def test_value_expectile_travels_with_save_and_load(tmp_path):
     model = make_model(value_expectile=0.7)
     model.save(tmp_path / "expectile.zip")
     assert DVPMC.load(tmp_path / "expectile.zip", env=ChainEnv()).value_expectile == 0.7
+
+
+def test_value_improvement_is_the_models_best_one_step_gain_over_the_stored_action():
+    model = make_model(value_improvement_samples=8, value_improvement_noise=0.5, model_gradient_steps=50)
+    fill(model, [(A, B, 1.0, False, False), (B, C, 2.0, False, False)], copies=4)
+    model.fit_models()
+    policy = model.policy
+    obs = th.as_tensor(np.stack([one_hot(A), one_hot(B), one_hot(A)]))
+    actions = th.tensor([[-1.0], [0.3], [0.9]])
+
+    def q(state: th.Tensor, action: th.Tensor) -> th.Tensor:  # r^(s, u, s') + gamma V_target(s'), by hand
+        next_state = policy.dynamics(state, action)
+        return policy.reward_model(state, action, next_state) + GAMMA * policy.value_target(next_state)
+
+    th.manual_seed(7)
+    noise = 0.5 * th.randn(3, 8, 1)
+    with th.no_grad():
+        expected = np.array(
+            [
+                max(0.0, max(q(obs[i : i + 1], (actions[i] + noise[i, k]).clamp(-1, 1)[None]).item() for k in range(8))
+                - q(obs[i : i + 1], actions[i : i + 1]).item())
+                for i in range(3)
+            ]
+        )
+        th.manual_seed(7)
+        improvement = model._improvement(obs, actions)
+    np.testing.assert_allclose(improvement.numpy(), expected, rtol=1e-4, atol=1e-5)
+    assert (improvement > 0).any()  # not a gain that is always clamped away
+    # Without noise every candidate is the stored action: nothing to gain.
+    model.value_improvement_noise = 0.0
+    with th.no_grad():
+        assert model._improvement(obs, actions).abs().max().item() == 0.0
+
+
+def test_value_improvement_lifts_the_td_value_above_the_stored_actions():
+    # From A the stored action -1 earns 1 and ends the episode; the known reward 2 + u says larger
+    # actions earn more, and the known termination ends every step, so q(A, u) = 2 + u and the
+    # target is 1 + E[max_k clip(eps_k, 0, 2)] over 8 standard normal draws (noise 1).
+    rng = np.random.default_rng(0)
+    gain = np.clip(rng.standard_normal((200_000, 8)), 0.0, 2.0).max(axis=1).mean()
+    fitted = {}
+    for samples in (0, 8):
+        model = make_model(
+            learning_rate=3e-3,
+            value_improvement_samples=samples,
+            value_improvement_noise=1.0,
+            reward_fn=lambda obs, action, next_obs: 2.0 + action[:, 0],
+            termination_fn=lambda obs, action, next_obs: th.ones(len(obs)),
+        )
+        for _ in range(20):
+            model.replay_buffer.add(
+                one_hot(A)[None], one_hot(B)[None], np.array([[-1.0]], dtype=np.float32), np.array([1.0], dtype=np.float32),
+                np.array([True]), [{"TimeLimit.truncated": False}],
+            )
+        model.train(gradient_steps=1500, batch_size=32)
+        fitted[samples] = values(model)[A]
+    assert fitted[0] == pytest.approx(1.0, abs=0.15)
+    assert fitted[8] == pytest.approx(1.0 + gain, abs=0.15)
+
+
+def test_value_improvement_travels_with_save_and_load(tmp_path):
+    model = make_model(value_improvement_samples=4, value_improvement_noise=0.1)
+    model.save(tmp_path / "improvement.zip")
+    loaded = DVPMC.load(tmp_path / "improvement.zip", env=ChainEnv())
+    assert (loaded.value_improvement_samples, loaded.value_improvement_noise) == (4, 0.1)

@@ -177,6 +177,24 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         ``objective="reward_value"``; Box observations only.
     :param value_rollout_noise: Standard deviation of that action noise, in units of the normalised
         action range ``[-1, 1]``, at least 0 (default 0.25, CEM's initial standard deviation).
+    :param value_improvement_samples: Actions K tried through the models at every TD update's states,
+        at least 0 (default 0: the plain TD target). The TD value estimates the planners that
+        collected the data; with K > 0 its target also takes the one-step improvement that the
+        models find over the stored action :math:`a`:
+        :math:`y = r + \\gamma (1 - d) V_{target}(s') + \\max(0, \\max_k \\hat q(s, a_k) - \\hat q(s, a))`,
+        where :math:`\\hat q(s, u) = \\hat r + \\gamma (1 - \\hat p) V_{target}(\\hat s')` is the
+        ``"reward_value"`` score of the one step :math:`u` from :math:`s` and the :math:`a_k` are
+        :math:`a` plus Gaussian noise of standard deviation ``value_improvement_noise``, clipped to
+        ``[-1, 1]``. Value targets from a lookahead that maximises over actions through the model
+        are those of Oh, Singh & Lee, "Value Prediction Network", NeurIPS 2017,
+        https://arxiv.org/abs/1707.03497, and of Lowrey et al., "Plan Online, Learn Offline",
+        ICLR 2019, https://arxiv.org/abs/1811.01848; here the model scores only the difference to
+        the stored action, so the real transition's reward and next state stay in the target and an
+        error the model makes alike for nearby actions cancels. Each TD update costs about K + 1
+        one-step imagined transitions per minibatch row. Needs ``objective="reward_value"``; Box
+        observations only.
+    :param value_improvement_noise: Standard deviation of those actions' noise, in units of the
+        normalised action range ``[-1, 1]``, at least 0 (default 0.25, CEM's initial standard deviation).
     :param value_expectile: :math:`\\tau` of the value's TD regression, in (0, 1): 0.5 (default) is
         the mean squared error of the paper; above 0.5 the expectile loss of
         :func:`~sb3_dvpmc.common.models.expectile_loss` weighs the targets above the prediction more
@@ -298,6 +316,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         value_expansion: int = 0,
         value_rollout_steps: int = 0,
         value_rollout_noise: float = 0.25,
+        value_improvement_samples: int = 0,
+        value_improvement_noise: float = 0.25,
         value_expectile: float = 0.5,
         value_learner: str = "td",
         sac_kwargs: dict[str, Any] | None = None,
@@ -346,6 +366,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             value_expansion=value_expansion,
             value_rollout_steps=value_rollout_steps,
             value_rollout_noise=value_rollout_noise,
+            value_improvement_samples=value_improvement_samples,
+            value_improvement_noise=value_improvement_noise,
             value_expectile=value_expectile,
             value_learner=value_learner,
             sac_kwargs=sac_kwargs,
@@ -401,7 +423,12 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             check_n_step_buffer(n_steps, gamma, env.observation_space, replay_buffer_class, replay_buffer_kwargs)
             if is_goal_based(env.observation_space, replay_buffer_class):
                 check_goal_env(env)
-                for name, setting in (("value_expansion", value_expansion), ("value_rollout_steps", value_rollout_steps)):
+                model_targets = (
+                    ("value_expansion", value_expansion),
+                    ("value_rollout_steps", value_rollout_steps),
+                    ("value_improvement_samples", value_improvement_samples),
+                )
+                for name, setting in model_targets:
                     if setting:
                         raise ValueError(
                             f"DVPMC's {name} is supported for Box observations only, not on goal-based "
@@ -463,6 +490,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         self.value_expansion = int(value_expansion)
         self.value_rollout_steps = int(value_rollout_steps)
         self.value_rollout_noise = float(value_rollout_noise)
+        self.value_improvement_samples = int(value_improvement_samples)
+        self.value_improvement_noise = float(value_improvement_noise)
         self.plan_noise_scale = float(plan_noise_scale)
         self.value_expectile = float(value_expectile)
         self.value_learner = value_learner
@@ -511,8 +540,13 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             raise bad("prior_objective", f"supported objectives are {list(PRIOR_OBJECTIVES)}")
         if not is_int(params["n_steps"]) or params["n_steps"] < 1:
             raise bad("n_steps", "it must be an integer >= 1 (1: TD(0) targets)")
-        # Both imagine steps through the models whose predicted rewards end with the value.
-        for name, off in (("value_expansion", "no expansion"), ("value_rollout_steps", "real transitions only")):
+        # Each imagines steps through the models whose predicted rewards end with the value.
+        model_targets = (
+            ("value_expansion", "no expansion"),
+            ("value_rollout_steps", "real transitions only"),
+            ("value_improvement_samples", "the plain TD target"),
+        )
+        for name, off in model_targets:
             if not is_int(params[name]) or params[name] < 0:
                 raise bad(name, f"it must be an integer >= 0 (0: {off})")
             if params[name] > 0 and params["objective"] != "reward_value":
@@ -522,8 +556,9 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
                 )
         if params["value_expansion"] > 0 and params["prior_fraction"] == 0:
             raise bad("value_expansion", "it needs the policy prior, whose actions it imagines: set prior_fraction > 0")
-        if not is_finite_number(params["value_rollout_noise"]) or params["value_rollout_noise"] < 0:
-            raise bad("value_rollout_noise", "it must be a finite number >= 0")
+        for name in ("value_rollout_noise", "value_improvement_noise"):
+            if not is_finite_number(params[name]) or params[name] < 0:
+                raise bad(name, "it must be a finite number >= 0")
         if not is_finite_number(params["plan_noise_scale"]) or params["plan_noise_scale"] < 0:
             raise bad("plan_noise_scale", "it must be a finite number >= 0 (0: no noise from the planner's spread)")
         if not is_finite_number(params["value_expectile"]) or not 0.0 < params["value_expectile"] < 1.0:
@@ -546,6 +581,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
                 value_penalty=0.0,
                 value_expansion=0,
                 value_rollout_steps=0,
+                value_improvement_samples=0,
                 value_expectile=0.5,
                 value_layer_norm=False,
             )
@@ -887,6 +923,19 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             weights = (valid * alive).flatten()
         return expectile_loss(policy.value.heads(here), target.flatten(), self.value_expectile, weights)
 
+    def _improvement(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """The one-step improvement over the stored actions that the models find (see
+        ``value_improvement_samples``): :math:`\\max(0, \\max_k \\hat q(s, a_k) - \\hat q(s, a))`, ``(batch,)``."""
+        policy, n_samples = self.policy, self.value_improvement_samples
+        stored = actions.unsqueeze(1)  # (batch, 1, action_dim)
+        noise = self.value_improvement_noise * th.randn(actions.shape[0], n_samples, actions.shape[1], device=actions.device)
+        # Candidate 0 is the stored action; one step each, all rows in one imagined rollout.
+        candidates = th.cat([stored, (stored + noise).clamp(-1.0, 1.0)], dim=1).unsqueeze(2)
+        rollout = policy.make_rollout(value_fn=policy.value_target)
+        q = rollout(obs, actions=candidates, particles=False).scores
+        assert q is not None
+        return (q[:, 1:].max(dim=1).values - q[:, 0]).clamp(min=0.0)
+
     def _skip_update(self, what: str) -> None:
         self._n_skipped_updates += 1
         if self._n_skipped_updates == 1:
@@ -900,9 +949,11 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         with :math:`d` the ``terminated`` flag only, so time-limit truncations bootstrap. With n-step
         returns (``n_steps > 1``) :math:`r` is the discounted sum and :math:`\\gamma` the buffer's
         per-sample :math:`\\gamma^k`; with ``value_expansion`` the bootstrap goes through the
-        models (:meth:`_bootstrap`); with ``value_rollout_steps`` each update adds the loss on
-        imagined transitions (:meth:`_imagined_value_loss`); ``value_expectile`` other than 0.5 makes
-        both losses the asymmetric expectile loss instead of the mean squared error.
+        models (:meth:`_bootstrap`); with ``value_improvement_samples`` the target adds the models'
+        one-step improvement over the stored action (:meth:`_improvement`); with
+        ``value_rollout_steps`` each update adds the loss on imagined transitions
+        (:meth:`_imagined_value_loss`); ``value_expectile`` other than 0.5 makes both losses the
+        asymmetric expectile loss instead of the mean squared error.
         """
         assert self.replay_buffer is not None
         if self._model_fit_due():
@@ -943,6 +994,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
                 # With several heads, value_target is their lower confidence bound: every head
                 # regresses on the same pessimistic target.
                 target = data.rewards.flatten() + (1.0 - data.dones.flatten()) * discounts * self._bootstrap(next_obs)
+                if self.value_improvement_samples:
+                    target = target + self._improvement(obs, data.actions.float())
             heads = value.heads(obs)
             loss = expectile_loss(heads, target, self.value_expectile)
             imagined_loss = self._imagined_value_loss(batch_size) if self.value_rollout_steps else None
