@@ -613,7 +613,7 @@ def test_value_improvement_lifts_the_td_value_above_the_stored_actions():
     # target is 1 + E[max_k clip(eps_k, 0, 2)] over 8 standard normal draws (noise 1).
     rng = np.random.default_rng(0)
     gain = np.clip(rng.standard_normal((200_000, 8)), 0.0, 2.0).max(axis=1).mean()
-    fitted = {}
+    fitted, logged = {}, {}
     for samples in (0, 8):
         model = make_model(
             learning_rate=3e-3,
@@ -629,6 +629,9 @@ def test_value_improvement_lifts_the_td_value_above_the_stored_actions():
             )
         model.train(gradient_steps=1500, batch_size=32)
         fitted[samples] = values(model)[A]
+        logged[samples] = model.logger.name_to_value.get("train/value_improvement")
+    assert logged[0] is None
+    assert logged[8] == pytest.approx(gain, abs=0.2)  # the mean gain of the last round's minibatches
     assert fitted[0] == pytest.approx(1.0, abs=0.15)
     assert fitted[8] == pytest.approx(1.0 + gain, abs=0.15)
 

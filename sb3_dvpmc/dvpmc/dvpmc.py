@@ -982,6 +982,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         losses: list[float] = []
         imagined_losses: list[float] = []
         spreads: list[float] = []
+        gains: list[float] = []
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             if isinstance(data.observations, dict):  # goal-based: relabelled by HerReplayBuffer
@@ -995,7 +996,9 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
                 # regresses on the same pessimistic target.
                 target = data.rewards.flatten() + (1.0 - data.dones.flatten()) * discounts * self._bootstrap(next_obs)
                 if self.value_improvement_samples:
-                    target = target + self._improvement(obs, data.actions.float())
+                    gain = self._improvement(obs, data.actions.float())
+                    target = target + gain
+                    gains.append(gain.mean().item())
             heads = value.heads(obs)
             loss = expectile_loss(heads, target, self.value_expectile)
             imagined_loss = self._imagined_value_loss(batch_size) if self.value_rollout_steps else None
@@ -1021,6 +1024,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             self.logger.record("train/imagined_value_loss", float(np.mean(imagined_losses)))
         if spreads:
             self.logger.record("train/value_head_std", float(np.mean(spreads)))
+        if gains:
+            self.logger.record("train/value_improvement", float(np.mean(gains)))
 
     def learn(
         self: SelfDVPMC,
