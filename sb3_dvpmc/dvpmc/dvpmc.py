@@ -46,6 +46,12 @@ SelfDVPMC = TypeVar("SelfDVPMC", bound="DVPMC")
 SAC_KEYS = ("learning_rate", "tau", "ent_coef", "target_update_interval", "target_entropy", "policy_kwargs")
 
 # DVPMC's own planner settings; each planner gets those it has (MPPI has no elites).
+#: The value-target settings that imagine steps through the models, with what their 0 means.
+_MODEL_VALUE_TARGETS = {
+    "value_expansion": "no expansion",
+    "value_rollout_steps": "real transitions only",
+    "value_improvement_samples": "the plain TD target",
+}
 _PLANNER_ARGS = ("horizon", "population_size", "n_elites", "n_iterations")
 #: The acting settings :func:`dvpmc_planner_settings` reads, as DVPMC's constructor names them.
 ACTING_KEYS = ("planner", *_PLANNER_ARGS, "planner_kwargs")
@@ -423,13 +429,13 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             check_n_step_buffer(n_steps, gamma, env.observation_space, replay_buffer_class, replay_buffer_kwargs)
             if is_goal_based(env.observation_space, replay_buffer_class):
                 check_goal_env(env)
-                model_targets = (
-                    ("value_expansion", value_expansion),
-                    ("value_rollout_steps", value_rollout_steps),
-                    ("value_improvement_samples", value_improvement_samples),
+                settings = dict(
+                    value_expansion=value_expansion,
+                    value_rollout_steps=value_rollout_steps,
+                    value_improvement_samples=value_improvement_samples,
                 )
-                for name, setting in model_targets:
-                    if setting:
+                for name in _MODEL_VALUE_TARGETS:
+                    if settings[name]:
                         raise ValueError(
                             f"DVPMC's {name} is supported for Box observations only, not on goal-based "
                             "tasks (HerReplayBuffer relabels goals that an imagined rollout would not)."
@@ -541,12 +547,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         if not is_int(params["n_steps"]) or params["n_steps"] < 1:
             raise bad("n_steps", "it must be an integer >= 1 (1: TD(0) targets)")
         # Each imagines steps through the models whose predicted rewards end with the value.
-        model_targets = (
-            ("value_expansion", "no expansion"),
-            ("value_rollout_steps", "real transitions only"),
-            ("value_improvement_samples", "the plain TD target"),
-        )
-        for name, off in model_targets:
+        for name, off in _MODEL_VALUE_TARGETS.items():
             if not is_int(params[name]) or params[name] < 0:
                 raise bad(name, f"it must be an integer >= 0 (0: {off})")
             if params[name] > 0 and params["objective"] != "reward_value":
