@@ -122,6 +122,7 @@ def test_n_step_buffer_with_another_gamma_is_rejected():
         ({"planner": "mppi", "planner_kwargs": {"temperature": 0.0}}, r"temperature=0\.0"),
         ({"planner": "mppi", "planner_kwargs": {"noise_std": [0.1, -0.2]}}, r"noise_std=\[0\.1, -0\.2\]"),
         ({"planner": "icem", "planner_kwargs": {"noise_beta": -1.0}}, r"noise_beta=-1\.0"),
+        ({"planner_kwargs": {"noise_beta": -0.5}}, r"noise_beta=-0\.5"),
         ({"planner": "icem", "planner_kwargs": {"keep_elites": 2.0}}, r"keep_elites=2\.0"),
         ({"planner": "icem", "planner_kwargs": {"decay": 0.5}}, r"decay=0\.5"),
         ({"model_train_freq": 0}, r"model_train_freq=0"),
@@ -292,7 +293,11 @@ def test_invalid_model_settings_are_rejected_before_any_env_is_built(kwargs, mat
 @pytest.mark.parametrize(
     "planner, planner_kwargs, match",
     [
-        ("cem", {"temperature": 1.0}, r"unknown keys \['temperature'\]; 'cem' accepts \['init_std', 'min_std', 'smoothing'\]"),
+        (
+            "cem",
+            {"temperature": 1.0},
+            r"unknown keys \['temperature'\]; 'cem' accepts \['init_std', 'min_std', 'noise_beta', 'smoothing'\]",
+        ),
         (
             "mppi",
             {"init_std": 0.5},

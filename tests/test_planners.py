@@ -326,6 +326,8 @@ def test_forget_zeroes_the_rows_of_done_envs():
         ({"init_std": 0.0}, r"init_std=0\.0"),
         ({"init_std": float("inf")}, "init_std=inf"),
         ({"min_std": 2.0}, r"min_std=2\.0"),
+        ({"noise_beta": -1.0}, r"noise_beta=-1\.0"),
+        ({"noise_beta": float("nan")}, "noise_beta=nan"),
     ],
 )
 def test_cem_rejects_bad_settings(kwargs, match):
@@ -540,19 +542,22 @@ def test_coloured_noise_short_horizons_have_unit_variance(n):
     assert coloured_noise(2.0, (0, 3, n)).shape == (0, 3, n)
 
 
+@pytest.mark.parametrize("name", ["cem", "icem"])
 @pytest.mark.parametrize("beta, low, high", [(0.0, -0.1, 0.1), (1.0, 0.3, 0.6), (2.0, 0.65, 1.0)])
-def test_icem_samples_are_coloured_along_the_horizon(beta, low, high):
+def test_samples_are_coloured_along_the_horizon(name, beta, low, high):
     seen = []
 
     def score_fn(obs, actions):
         seen.append(actions.clone())
         return th.zeros(actions.shape[:2])
 
-    settings = ICEMSettings(horizon=32, population_size=400, n_elites=10, n_iterations=1, noise_beta=beta, init_std=0.2)
-    planner = ICEMPlanner(2, settings)
+    kwargs = {"horizon": 32, "population_size": 400, "n_elites": 10, "n_iterations": 1, "init_std": 0.2}
+    settings = planner_settings(name, noise_beta=beta, **kwargs)
+    planner = make_planner(settings, 2)
     planner.plan(th.zeros(3, 1), score_fn, generator=seeded())
-    # Without the mean (a candidate of the first and last iterations) and the zero kept elites of a fresh start.
-    samples = seen[0][:, 1 + settings.n_keep :]
+    # Without the mean (candidate 0) and, for iCEM, the zero kept elites of a fresh start.
+    n_fixed = 1 + (settings.n_keep if isinstance(settings, ICEMSettings) else 0)
+    samples = seen[0][:, n_fixed:]
     # Lag-1 autocorrelation along the time axis (dim 2), per action dimension.
     x = samples - samples.mean(dim=2, keepdim=True)
     lag1 = (x[:, :, 1:] * x[:, :, :-1]).sum(dim=2) / (x**2).sum(dim=2)
@@ -862,6 +867,7 @@ def test_planner_settings_fit_per_dimension_settings():
         planner_settings("pets")
     assert ICEMSettings().noise_beta == 2.0
     assert planner_settings("icem").noise_beta == 2.0
+    assert CEMSettings().noise_beta == 0.0  # CEM's white noise, drawn as before the setting existed
 
 
 @pytest.mark.parametrize("name", ["cem", "icem"])

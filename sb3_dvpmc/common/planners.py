@@ -126,6 +126,8 @@ class CEMSettings(PlannerSettings):
     :param smoothing: Weight of the previous mean and std in the update, in ``[0, 1)``.
     :param init_std: Initial standard deviation, in units of the normalised action range ``[-1, 1]``.
     :param min_std: Lower bound on the standard deviation, keeps some exploration.
+    :param noise_beta: Colour beta >= 0 of the sampling noise along the horizon (:func:`coloured_noise`;
+        0: white noise, CEM's own; iCEM's paper: 2 to 2.5).
     """
 
     name: ClassVar[str] = "cem"
@@ -135,6 +137,7 @@ class CEMSettings(PlannerSettings):
     smoothing: float = 0.1
     init_std: float = 0.25
     min_std: float = 0.05
+    noise_beta: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -144,6 +147,8 @@ class CEMSettings(PlannerSettings):
             raise _bad("n_elites", self.n_elites, requirement)
         _check_int("n_iterations", self.n_iterations)
         _check_gaussian(self.smoothing, self.init_std, self.min_std)
+        if not is_finite_number(self.noise_beta) or self.noise_beta < 0.0:
+            raise _bad("noise_beta", self.noise_beta, "it must be a finite number >= 0")
 
     def max_proposals(self) -> int:
         return self.population_size - 1  # candidate 0 is the current mean
@@ -205,11 +210,10 @@ class MPPISettings(PlannerSettings):
 class ICEMSettings(CEMSettings):
     """
     Settings of :class:`ICEMPlanner`: those of :class:`CEMSettings` (``population_size`` is the
-    first iteration's), a wider ``init_std`` (0.5) and
+    first iteration's), a wider ``init_std`` (0.5), the paper's coloured noise (``noise_beta`` 2) and
 
     :param decay: Population decay factor gamma >= 1 (1: constant population).
     :param keep_elites: Fraction xi of the elites carried to the next iteration and env step, in ``[0, 1]``.
-    :param noise_beta: Colour beta >= 0 of the sampling noise (0: white; the paper: 2 to 2.5).
     """
 
     name: ClassVar[str] = "icem"
@@ -224,8 +228,6 @@ class ICEMSettings(CEMSettings):
             raise _bad("decay", self.decay, "it must be a finite number >= 1")
         if not is_finite_number(self.keep_elites) or not 0.0 <= self.keep_elites <= 1.0:
             raise _bad("keep_elites", self.keep_elites, "it must be in [0, 1]")
-        if not is_finite_number(self.noise_beta) or self.noise_beta < 0.0:
-            raise _bad("noise_beta", self.noise_beta, "it must be a finite number >= 0")
 
     @property
     def n_keep(self) -> int:
@@ -420,11 +422,17 @@ def _gaussian_candidates(
     population_size: int,
     generator: th.Generator | None,
     proposals: th.Tensor | None,
+    noise_beta: float = 0.0,
 ) -> th.Tensor:
-    # ``population_size`` sequences ``mean + std * N(0, 1)`` clipped to the bounds, with the mean as
-    # candidate 0 and the proposals (if any) next, in place of as many random samples.
-    shape = (mean.shape[0], population_size, *mean.shape[1:])
-    noise = th.randn(shape, device=mean.device, generator=generator)
+    # ``population_size`` sequences ``mean + std * noise`` clipped to the bounds, with the mean as
+    # candidate 0 and the proposals (if any) next, in place of as many random samples. The noise is
+    # standard normal, white (drawn directly, as before the colour existed) or coloured along the horizon.
+    n_envs, horizon, action_dim = mean.shape
+    if noise_beta == 0.0:
+        noise = th.randn((n_envs, population_size, horizon, action_dim), device=mean.device, generator=generator)
+    else:
+        noise = coloured_noise(noise_beta, (n_envs, population_size, action_dim, horizon), generator, mean.device)
+        noise = noise.transpose(-1, -2)
     samples = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1.0, 1.0)
     samples[:, 0] = mean
     if proposals is not None:
@@ -483,7 +491,8 @@ class CEMPlanner(BasePlanner):
     Learning for Predictive Control of Robotic Systems with Dense and Sparse Rewards", J Intell Robot
     Syst 2024, Algorithm 1 line 11).
 
-    Each iteration samples ``population_size`` sequences from a diagonal Gaussian, clipped to the
+    Each iteration samples ``population_size`` sequences from a diagonal Gaussian (with
+    ``noise_beta > 0``, its noise coloured along the horizon as in iCEM), clipped to the
     action bounds, scores them, and refits mean and standard deviation to the ``n_elites`` best,
     smoothed with the previous estimate: ``new = smoothing * old + (1 - smoothing) * elite``.
     The current mean is always one of the candidates (and the proposals, if any, the next ones),
@@ -509,7 +518,7 @@ class CEMPlanner(BasePlanner):
         mean = memory["plan"]
         std = th.full_like(mean, s.init_std)
         for _ in range(s.n_iterations):
-            samples = _gaussian_candidates(mean, std, s.population_size, generator, proposals)
+            samples = _gaussian_candidates(mean, std, s.population_size, generator, proposals, s.noise_beta)
             _, _, mean, std = _refit_to_elites(samples, score_fn(obs, samples), mean, std, s)
         return mean, {"action_std": std[:, 0]}
 

@@ -237,7 +237,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
     :param n_elites: Elite sequences of CEM and iCEM, between 1 and ``population_size`` (MPPI has none
         and ignores it).
     :param n_iterations: Planner iterations per action, at least 1.
-    :param planner_kwargs: Further planner settings: for CEM ``smoothing``, ``init_std``, ``min_std``;
+    :param planner_kwargs: Further planner settings: for CEM ``smoothing``, ``init_std``, ``min_std``,
+        ``noise_beta``;
         for MPPI ``temperature``, ``noise_std``, ``smoothing``; for iCEM ``decay``, ``keep_elites``,
         ``noise_beta``, ``smoothing``, ``init_std``, ``min_std``.
     :param model_train_freq: When to fit the predictive, reward and termination models: an int
