@@ -45,13 +45,13 @@ SelfDVPMC = TypeVar("SelfDVPMC", bound="DVPMC")
 #: its batch size, discount and updates per env step are DVPMC's own.
 SAC_KEYS = ("learning_rate", "tau", "ent_coef", "target_update_interval", "target_entropy", "policy_kwargs")
 
-# DVPMC's own planner settings; each planner gets those it has (MPPI has no elites).
 #: The value-target settings that imagine steps through the models, with what their 0 means.
 _MODEL_VALUE_TARGETS = {
     "value_expansion": "no expansion",
     "value_rollout_steps": "real transitions only",
     "value_improvement_samples": "the plain TD target",
 }
+# DVPMC's own planner settings; each planner gets those it has (MPPI has no elites).
 _PLANNER_ARGS = ("horizon", "population_size", "n_elites", "n_iterations")
 #: The acting settings :func:`dvpmc_planner_settings` reads, as DVPMC's constructor names them.
 ACTING_KEYS = ("planner", *_PLANNER_ARGS, "planner_kwargs")
