@@ -219,7 +219,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         improving actor (the terminal value of Sikchi, Zhou & Held, "Learning Off-Policy with
         Online Planning", CoRL 2021, https://arxiv.org/abs/2008.10066). The TD value
         model's settings (``n_values``, ``value_penalty``, ``value_expansion``,
-        ``value_rollout_steps``, ``value_expectile``, ``value_layer_norm``) then do not apply and
+        ``value_rollout_steps``, ``value_expectile``, ``value_layer_norm``, ``value_normalize_input``) then do not apply and
         are refused; Box observations only.
     :param sac_kwargs: Settings of that SAC (only with ``value_learner="sac"``): ``learning_rate``,
         ``tau``, ``ent_coef``, ``target_update_interval``, ``target_entropy`` and ``policy_kwargs``
@@ -278,8 +278,8 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         ``None`` leaves torch's setting. One thread is the default because planning runs many small
         matrix products, which lose badly to thread contention when another process shares the cores.
     :param policy_kwargs: The policy's network settings (``dynamics_net_arch``, ``value_net_arch``,
-        ``value_layer_norm``, ``reward_net_arch``, ``termination_net_arch``, ``prior_net_arch``, ``prior_noise_std``,
-        ``activation_fn``, ``batch_norm``, ``compile_models``, ``optimizer_class``, ``optimizer_kwargs``);
+        ``value_layer_norm``, ``value_normalize_input``, ``reward_net_arch``, ``termination_net_arch``, ``prior_net_arch``,
+        ``prior_noise_std``, ``activation_fn``, ``batch_norm``, ``compile_models``, ``optimizer_class``, ``optimizer_kwargs``);
         DVPMC's own settings given there too raise a ``ValueError`` naming both places.
     :param stats_window_size: Window size for the rollout logging.
     :param tensorboard_log: The log location for TensorBoard (if None, no logging).
@@ -380,6 +380,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
             sac_kwargs=sac_kwargs,
             plan_noise_scale=plan_noise_scale,
             value_layer_norm=(policy_kwargs or {}).get("value_layer_norm", False),
+            value_normalize_input=(policy_kwargs or {}).get("value_normalize_input"),
         )
         acting = dict(
             planner=planner,
@@ -417,6 +418,12 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         layer_norm = (policy_kwargs or {}).get("value_layer_norm", False)
         if not isinstance(layer_norm, (bool, np.bool_)):
             raise ValueError(f"Invalid DVPMC hyperparameter: policy_kwargs value_layer_norm={layer_norm!r}; use True or False")
+        normalize_input = (policy_kwargs or {}).get("value_normalize_input")
+        if normalize_input is not None and not isinstance(normalize_input, (bool, np.bool_)):
+            raise ValueError(
+                f"Invalid DVPMC hyperparameter: policy_kwargs value_normalize_input={normalize_input!r}; "
+                "use True, False or None (on for goal-based observations only)"
+            )
         if dynamics_model == "ensemble" and (policy_kwargs or {}).get("batch_norm"):
             raise ValueError(
                 "Invalid DVPMC hyperparameter: policy_kwargs batch_norm=True is not supported with dynamics_model='ensemble'"
@@ -586,6 +593,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
                 value_improvement_samples=0,
                 value_expectile=0.5,
                 value_layer_norm=False,
+                value_normalize_input=None,
             )
             for name, default in td_only.items():
                 if params[name] != default:

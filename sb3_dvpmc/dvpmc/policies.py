@@ -59,6 +59,9 @@ class DVPMCPolicy(BasePolicy):
     :param value_net_arch: Hidden layers of the value model (of each of its heads).
     :param value_layer_norm: Layer normalisation before each activation of the value model
         (see :class:`~sb3_dvpmc.common.models.ValueModel`); off by default.
+    :param value_normalize_input: Standardise the value model's input with the statistics of the
+        buffer's observations, recomputed at every model fit. ``None`` (the default) turns it on for
+        goal-based (Dict) observations only, whose goals differ by centimetres around a metre.
     :param n_values: Heads of the value model (see :class:`~sb3_dvpmc.common.models.ValueModel`), 1 by default.
     :param value_penalty: :math:`\\kappa` of the value heads' lower confidence bound
         :math:`\\operatorname{mean} - \\kappa \\operatorname{std}`, used by the planner and the TD targets.
@@ -112,6 +115,7 @@ class DVPMCPolicy(BasePolicy):
         dynamics_net_arch: list[int] | None = None,
         value_net_arch: list[int] | None = None,
         value_layer_norm: bool = False,
+        value_normalize_input: bool | None = None,
         n_values: int = 1,
         value_penalty: float = 0.0,
         value_learner: str = "td",
@@ -181,6 +185,7 @@ class DVPMCPolicy(BasePolicy):
         self.dynamics_net_arch = list(dynamics_net_arch or [200, 200])
         self.value_net_arch = list(value_net_arch or [256, 256])
         self.value_layer_norm = bool(value_layer_norm)
+        self.value_normalize_input = self.goal_based if value_normalize_input is None else bool(value_normalize_input)
         self.reward_net_arch = list(reward_net_arch or [64, 64])
         self.termination_net_arch = list(termination_net_arch or [64, 64])
         self.prior_net_arch = list(prior_net_arch or [256, 256])
@@ -218,7 +223,8 @@ class DVPMCPolicy(BasePolicy):
             self.actor_critic = SACPolicy(flat_space, action_space, lr_schedule, **self.actor_critic_kwargs)
             # The entropy coefficient (log scale) lives here so that it is saved with the weights.
             self.log_ent_coef = nn.Parameter(th.zeros(1))
-        value_args = (obs_dim, self.value_net_arch, activation_fn, self.goal_based, self.n_values, self.value_penalty)
+        normalize = self.value_normalize_input
+        value_args = (obs_dim, self.value_net_arch, activation_fn, normalize, self.n_values, self.value_penalty)
         self.value = ValueModel(*value_args, layer_norm=self.value_layer_norm)
         self.value_target = ValueModel(*value_args, layer_norm=self.value_layer_norm)
         self.value_target.load_state_dict(self.value.state_dict())
@@ -275,6 +281,7 @@ class DVPMCPolicy(BasePolicy):
                 dynamics_net_arch=self.dynamics_net_arch,
                 value_net_arch=self.value_net_arch,
                 value_layer_norm=self.value_layer_norm,
+                value_normalize_input=self.value_normalize_input,
                 n_values=self.n_values,
                 value_penalty=self.value_penalty,
                 value_learner=self.value_learner,
