@@ -176,6 +176,10 @@ def test_n_step_buffer_with_another_gamma_is_rejected():
             {"value_learner": "sac", "policy_kwargs": {"value_layer_norm": True}},
             r"value_layer_norm=True: it shapes the TD-learned value",
         ),
+        (
+            {"value_learner": "sac", "policy_kwargs": {"value_normalize_input": True}},
+            r"value_normalize_input=True: it shapes the TD-learned value",
+        ),
         ({"value_learner": "sac", "sac_kwargs": {"buffer_size": 10}}, r"sac_kwargs=.*unknown keys \['buffer_size'\]"),
         ({"value_learner": "sac", "sac_kwargs": [("tau", 0.1)]}, r"sac_kwargs=.*it must be a dict"),
         ({"sac_kwargs": {"tau": 0.1}}, r"sac_kwargs=.*value_learner='sac' only"),
@@ -282,6 +286,7 @@ def test_unknown_or_duplicated_planner_kwargs_are_named(planner_kwargs, match):
         ({"dynamics_model": "ensemble", "ensemble_kwargs": {"particles": 4}}, r"Unknown ensemble_kwargs keys \['particles'\]"),
         ({"dynamics_model": "ensemble", "policy_kwargs": {"batch_norm": True}}, r"batch_norm=True.*ensemble"),
         ({"policy_kwargs": {"value_layer_norm": "yes"}}, r"value_layer_norm='yes'; use True or False"),
+        ({"policy_kwargs": {"value_normalize_input": 1}}, r"value_normalize_input=1; use True, False or None"),
     ],
 )
 def test_invalid_model_settings_are_rejected_before_any_env_is_built(kwargs, match):

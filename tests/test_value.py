@@ -317,6 +317,98 @@ def test_value_layer_norm_learns_the_chain_and_travels_with_save_and_load(tmp_pa
         assert th.equal(loaded.policy.value(obs), model.policy.value(obs))
 
 
+class AffineChainEnv(ChainEnv):
+    """The chain with observations 100 * one-hot + 50: the same task in other units."""
+
+    observation_space = spaces.Box(-np.inf, np.inf, (3,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        return affine(obs), info
+
+    def step(self, action):
+        obs, *rest = super().step(action)
+        return affine(obs), *rest
+
+
+def affine(obs: np.ndarray) -> np.ndarray:
+    return (100.0 * obs + 50.0).astype(np.float32)
+
+
+def train_chain_value(env: gym.Env, transform, normalize_input: bool | None) -> DVPMC:
+    kwargs = {"dynamics_net_arch": [8], "reward_net_arch": [8], "termination_net_arch": [4], "value_net_arch": [64, 64]}
+    model = DVPMC(
+        "MlpPolicy",
+        env,
+        gamma=GAMMA,
+        learning_starts=0,
+        learning_rate=3e-3,
+        tau=0.05,
+        model_gradient_steps=1,
+        model_batch_size=8,
+        horizon=1,
+        population_size=4,
+        n_elites=2,
+        seed=0,
+        policy_kwargs={**kwargs, "value_normalize_input": normalize_input},
+    )
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        for s, s_next, r, done, truncated in TRANSITIONS:
+            model.replay_buffer.add(
+                transform(one_hot(s))[None],
+                transform(one_hot(s_next))[None],
+                rng.uniform(-1, 1, size=(1, 1)).astype(np.float32),
+                np.array([r], dtype=np.float32),
+                np.array([done]),
+                [{"TimeLimit.truncated": truncated}],
+            )
+    model.fit_models()  # sets the value's input statistics
+    model.train(gradient_steps=500, batch_size=32)
+    return model
+
+
+def chain_values(model: DVPMC, transform) -> np.ndarray:
+    with th.no_grad():
+        return model.policy.value(th.as_tensor(transform(np.eye(3, dtype=np.float32)))).numpy()
+
+
+def test_value_input_normalisation_is_off_on_box_observations_unless_asked_for():
+    assert make_model().policy.value.obs_normalizer is None
+    model = make_model(policy_kwargs={"value_normalize_input": True})
+    for value_model in (model.policy.value, model.policy.value_target):
+        assert value_model.obs_normalizer is not None
+    fill(model, TRANSITIONS, copies=4)
+    model.fit_models()
+    stored = model.replay_buffer.observations[: model.replay_buffer.size(), 0]
+    for value_model in (model.policy.value, model.policy.value_target):
+        # statistics of the training split of the stored observations, about those of all of them
+        np.testing.assert_allclose(value_model.obs_normalizer.mean.numpy(), stored.mean(axis=0), atol=0.15)
+        assert not th.allclose(value_model.obs_normalizer.std, th.ones(3))
+
+
+@pytest.mark.parametrize("normalize_input", [False, True])
+def test_value_input_normalisation_makes_the_value_blind_to_the_units_of_the_observation(normalize_input):
+    plain = train_chain_value(ChainEnv(), lambda obs: obs, normalize_input)
+    scaled = train_chain_value(AffineChainEnv(), affine, normalize_input)
+    v_plain, v_scaled = chain_values(plain, lambda obs: obs), chain_values(scaled, affine)
+    # standardised inputs are the same numbers in both units, so are the weights and values
+    assert np.allclose(v_plain, v_scaled, atol=1e-3) == normalize_input
+    if normalize_input:
+        np.testing.assert_allclose(v_scaled, [CLOSED_FORM[A], CLOSED_FORM[B], CLOSED_FORM[C]], atol=0.5)
+
+
+def test_value_input_normalisation_travels_with_save_and_load(tmp_path):
+    model = train_chain_value(AffineChainEnv(), affine, True)
+    model.save(tmp_path / "normalised.zip")
+    loaded = DVPMC.load(tmp_path / "normalised.zip", env=AffineChainEnv())
+    assert loaded.policy.value_normalize_input
+    obs = th.as_tensor(affine(np.eye(3, dtype=np.float32)))
+    with th.no_grad():
+        assert th.equal(loaded.policy.value(obs), model.policy.value(obs))
+
+
 def test_a_network_takes_one_kind_of_normalisation():
     from sb3_dvpmc.common.models import build_mlp
 
