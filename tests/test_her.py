@@ -59,6 +59,12 @@ def test_goal_flag_is_detected_from_space_and_buffer(trained_point):
     assert not DVPMC("MlpPolicy", "Pendulum-v1", **tiny_dvpmc_kwargs()).policy.goal_based
 
 
+def test_goal_conditioned_value_standardises_its_input_unless_turned_off():
+    assert point_model().policy.value.obs_normalizer is not None
+    policy = point_model(policy_kwargs={"value_normalize_input": False}).policy
+    assert policy.value.obs_normalizer is None and policy.value_target.obs_normalizer is None
+
+
 def test_dvpmc_her_reaches_point_goals(trained_point):
     # Measured: 1.0 after 500 steps (seed 0); an untrained planner: 0.0.
     assert success_rate(trained_point) >= 0.8
