@@ -59,7 +59,7 @@ TRANSITIONS = [
 CLOSED_FORM = {A: 1.0 + 2.0 * GAMMA, B: 2.0, C: 1.0 / (1.0 - GAMMA)}
 
 
-def make_model(**kwargs) -> DVPMC:
+def make_model(env: gym.Env | None = None, **kwargs) -> DVPMC:
     settings = {
         "gamma": GAMMA,
         "learning_starts": 0,
@@ -77,18 +77,18 @@ def make_model(**kwargs) -> DVPMC:
         },
     }
     settings.update(kwargs)
-    model = DVPMC("MlpPolicy", ChainEnv(), **settings)
+    model = DVPMC("MlpPolicy", env if env is not None else ChainEnv(), **settings)
     model.set_logger(Logger(folder=None, output_formats=[]))
     return model
 
 
-def fill(model: DVPMC, transitions, copies: int) -> None:
+def fill(model: DVPMC, transitions, copies: int, transform=lambda obs: obs) -> None:
     rng = np.random.default_rng(0)
     for _ in range(copies):
         for s, s_next, r, done, truncated in transitions:
             model.replay_buffer.add(
-                one_hot(s)[None],
-                one_hot(s_next)[None],
+                transform(one_hot(s))[None],
+                transform(one_hot(s_next))[None],
                 rng.uniform(-1, 1, size=(1, 1)).astype(np.float32),
                 np.array([r], dtype=np.float32),
                 np.array([done]),
@@ -337,33 +337,8 @@ def affine(obs: np.ndarray) -> np.ndarray:
 
 def train_chain_value(env: gym.Env, transform, normalize_input: bool | None) -> DVPMC:
     kwargs = {"dynamics_net_arch": [8], "reward_net_arch": [8], "termination_net_arch": [4], "value_net_arch": [64, 64]}
-    model = DVPMC(
-        "MlpPolicy",
-        env,
-        gamma=GAMMA,
-        learning_starts=0,
-        learning_rate=3e-3,
-        tau=0.05,
-        model_gradient_steps=1,
-        model_batch_size=8,
-        horizon=1,
-        population_size=4,
-        n_elites=2,
-        seed=0,
-        policy_kwargs={**kwargs, "value_normalize_input": normalize_input},
-    )
-    model.set_logger(Logger(folder=None, output_formats=[]))
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        for s, s_next, r, done, truncated in TRANSITIONS:
-            model.replay_buffer.add(
-                transform(one_hot(s))[None],
-                transform(one_hot(s_next))[None],
-                rng.uniform(-1, 1, size=(1, 1)).astype(np.float32),
-                np.array([r], dtype=np.float32),
-                np.array([done]),
-                [{"TimeLimit.truncated": truncated}],
-            )
+    model = make_model(env, learning_rate=3e-3, tau=0.05, policy_kwargs={**kwargs, "value_normalize_input": normalize_input})
+    fill(model, TRANSITIONS, copies=20, transform=transform)
     model.fit_models()  # sets the value's input statistics
     model.train(gradient_steps=500, batch_size=32)
     return model
