@@ -668,10 +668,11 @@ def test_value_improvement_is_the_models_best_one_step_gain_over_the_stored_acti
         improvement = model._improvement(obs, actions)
     np.testing.assert_allclose(improvement.numpy(), expected, rtol=1e-4, atol=1e-5)
     assert (improvement > 0).any()  # not a gain that is always clamped away
-    # Without noise every candidate is the stored action: nothing to gain.
+    # Without noise every candidate is the stored action: nothing to gain, up to rounding (on some
+    # processors rows of one batched matrix product round differently in the last bits).
     model.value_improvement_noise = 0.0
     with th.no_grad():
-        assert model._improvement(obs, actions).abs().max().item() == 0.0
+        assert model._improvement(obs, actions).abs().max().item() <= 1e-5
 
 
 def test_value_improvement_lifts_the_td_value_above_the_stored_actions():
