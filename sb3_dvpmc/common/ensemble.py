@@ -171,8 +171,7 @@ class ProbabilisticEnsemble(DynamicsModel):
         lead = obs.shape[:-1]
         flat_obs, flat_action = obs.reshape(-1, obs.shape[-1]), action.reshape(-1, action.shape[-1])
         mean, _ = self._all_members(flat_obs, flat_action)
-        moved = self._moving(flat_obs) + self.delta_normalizer.unnormalize(mean.mean(dim=0))
-        return self._with_fixed(moved, flat_obs).reshape(*lead, self.obs_dim)
+        return self._moved_by(flat_obs, mean.mean(dim=0)).reshape(*lead, self.obs_dim)
 
     def _member_inputs(self, *tensors: th.Tensor) -> list[th.Tensor]:
         # A batch (batch, dim) is shown to every member; (n_members, batch, dim) is already per member.
@@ -322,8 +321,7 @@ class ProbabilisticEnsemble(DynamicsModel):
             if sample:
                 noise = th.randn(mean.shape, generator=generator, device=device, dtype=mean.dtype)
                 delta = mean + th.exp(0.5 * logvar) * noise
-            moved = self._moving(grouped_obs) + self.delta_normalizer.unnormalize(delta)
-            grouped_next = self._with_fixed(moved, grouped_obs).reshape(padded, self.obs_dim)
+            grouped_next = self._moved_by(grouped_obs, delta).reshape(padded, self.obs_dim)
             next_obs = th.empty_like(grouped_next)
             next_obs[flat_order] = grouped_next  # back to row order
             return next_obs[:batch_size]

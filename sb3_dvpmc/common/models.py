@@ -212,6 +212,10 @@ class DynamicsModel(nn.Module, ABC):
     def forward(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
         """The deterministic prediction of the next observation (model frame)."""
 
+    def _moved_by(self, obs: th.Tensor, normalized_delta: th.Tensor) -> th.Tensor:
+        # The observation after a predicted standardised state difference, the fixed entries kept.
+        return self._with_fixed(self._moving(obs) + self.delta_normalizer.unnormalize(normalized_delta), obs)
+
     @abstractmethod
     def loss(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         """Training loss on a minibatch indexed as :meth:`minibatch` returns it."""
@@ -242,12 +246,14 @@ class DynamicsModel(nn.Module, ABC):
         for k in range(actions.shape[0]):
             mask = valid[k].float()
             n_valid = mask.sum()
-            error = ((self.predict_normalized(state, actions[k]) - self.target(state, next_obs[k])) ** 2).mean(dim=-1)
+            delta = self.predict_normalized(state, actions[k])
+            error = ((delta - self.target(state, next_obs[k])) ** 2).mean(dim=-1)
             if k == 0 or n_valid > 0:
                 total = total + decay**k * (error * mask).sum() / n_valid.clamp(min=1.0)
                 weights += decay**k
             if k + 1 < actions.shape[0]:
-                state = self(state, actions[k])
+                # The same prediction moves the state on: one pass of the network per step.
+                state = self._moved_by(state, delta)
         return total / weights
 
     def can_fit(self, batch_size: int) -> bool:
@@ -316,8 +322,7 @@ class PredictiveModel(DynamicsModel):
 
     def forward(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
         """Predicted next observation for ``obs`` and scaled ``action``."""
-        moved = self._moving(obs) + self.delta_normalizer.unnormalize(self.predict_normalized(obs, action))
-        return self._with_fixed(moved, obs)
+        return self._moved_by(obs, self.predict_normalized(obs, action))
 
     def loss(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         """MSE between predicted and true standardised state differences (Algorithm 1 line 19)."""
