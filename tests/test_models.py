@@ -204,6 +204,16 @@ def test_multi_step_loss_feeds_the_models_own_predictions_back(decay):
         assert model.multi_step_loss(obs, actions, next_obs, valid, decay).item() == pytest.approx(expected_two)
 
 
+def test_multi_step_loss_runs_the_network_once_per_step():
+    # The predicted difference that is scored also moves the state on: k steps, k passes.
+    model = constant_delta_model(1.0, delta_std=2.0)
+    obs, actions, next_obs = unit_steps(6, 4)
+    calls = []
+    model.net.register_forward_hook(lambda module, inputs, output: calls.append(inputs[0].shape))
+    model.multi_step_loss(obs, actions, next_obs, th.ones(4, 6, dtype=th.bool), 0.5)
+    assert len(calls) == 4
+
+
 def test_multi_step_loss_trains_through_the_predicted_states():
     # A model that fits every one-step transition exactly has no multi-step error; one whose step
     # error is small but compounds has a multi-step gradient larger than its one-step gradient.
