@@ -242,15 +242,17 @@ class DynamicsModel(nn.Module, ABC):
         """
         state = obs
         total = th.zeros((), device=obs.device)
-        weights = 0.0
+        # Step 0 always counts, so the weights never sum to 0; a later step without a valid row adds
+        # nothing to the total and, by the mask, nothing to the weights (no host sync per step).
+        weights = th.ones((), device=obs.device)
         for k in range(actions.shape[0]):
             mask = valid[k].float()
             n_valid = mask.sum()
             delta = self.predict_normalized(state, actions[k])
             error = ((delta - self.target(state, next_obs[k])) ** 2).mean(dim=-1)
-            if k == 0 or n_valid > 0:
-                total = total + decay**k * (error * mask).sum() / n_valid.clamp(min=1.0)
-                weights += decay**k
+            total = total + decay**k * (error * mask).sum() / n_valid.clamp(min=1.0)
+            if k > 0:
+                weights = weights + decay**k * (n_valid > 0).float()
             if k + 1 < actions.shape[0]:
                 # The same prediction moves the state on: one pass of the network per step.
                 state = self._moved_by(state, delta)
