@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from sb3_dvpmc.benchmark import protocol, runs, stats
-from sb3_dvpmc.benchmark.__main__ import main, parse_args
+from sb3_dvpmc.benchmark.__main__ import _cpuinfo, main, parse_args
 from sb3_dvpmc.benchmark.report import plot, summarize
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -363,6 +363,7 @@ def test_each_run_records_its_own_command_and_the_folder_keeps_its_first(tmp_pat
     versions = command("runs/td3_seed1.json")["command"]["versions"]
     assert versions["torch"] == importlib.metadata.version("torch") and versions["gymnasium"] is not None
     assert command("command.json")["processor"]
+    assert set(command("command.json")["processor_details"]) <= {"cpu family", "model", "stepping", "cpu MHz", "cache size"}
     # The settings it was built with, as the row's hyperparams/ entry (or the policy alone) gives them.
     built_with = command("runs/td3_seed1.json")["hyperparams"]
     assert built_with["policy"] == "MlpPolicy" and built_with == protocol.hyperparams("td3", "Pendulum-v1", {})[1]
@@ -515,3 +516,16 @@ def test_mpcmfrl_run_evaluates_every_ablation_on_one_training_run(tmp_path):
     assert loaded.num_timesteps == 256 and loaded.lookahead
     assert (tmp_path / "runs" / "mpcmfrl_seed0_256_vecnormalize.pkl").exists()  # mpcmfrl.yml: normalize
     assert "return at 256, IQM [95% CI]" in summarize(str(tmp_path), None, ["mpcmfrl"], checkpoints=[256])
+
+
+def test_the_processor_details_are_the_first_processors_of_cpuinfo(tmp_path: Path) -> None:
+    # A virtual machine may name very different processors just "AMD EPYC": its family and model tell them apart.
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text(
+        "processor\t: 0\nmodel name\t: AMD EPYC\ncpu family\t: 23\nmodel\t\t: 1\ncpu MHz\t\t: 1996.248\n\n"
+        "processor\t: 1\nmodel name\t: other\ncpu family\t: 25\nmodel\t\t: 17\n\n"
+    )
+    fields = _cpuinfo(str(cpuinfo))
+    first = (fields["model name"], fields["cpu family"], fields["model"], fields["cpu MHz"])
+    assert first == ("AMD EPYC", "23", "1", "1996.248")
+    assert _cpuinfo(str(tmp_path / "missing")) == {}

@@ -122,6 +122,19 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def _cpuinfo(path: str = "/proc/cpuinfo") -> dict[str, str]:
+    """The first processor's fields of Linux's ``/proc/cpuinfo`` (empty where there is none)."""
+    fields: dict[str, str] = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            for line in f:
+                if not line.strip():
+                    break  # the end of the first processor's block
+                key, _, value = line.partition(":")
+                fields.setdefault(key.strip(), value.strip())
+    return fields
+
+
 def machine_info() -> dict[str, Any]:
     """
     Where a run is made, kept in its ``.json``: the same code and seed can train another agent on
@@ -129,22 +142,28 @@ def machine_info() -> dict[str, Any]:
     different machines are not paired runs of one seed.
 
     :return: The platform, the processor's model name (``platform.processor()``, or ``/proc/cpuinfo``'s
-        on Linux, where the former is empty; the architecture where neither names it), the CPU count,
-        and the versions of Python and of the packages a run's numbers depend on.
+        on Linux, where the former is empty; the architecture where neither names it), its family,
+        model, stepping, clock and cache as ``/proc/cpuinfo`` gives them (a virtual machine's model
+        name can be as short as "AMD EPYC" for processor generations of very different speed), the
+        CPU count, and the versions of Python and of the packages a run's numbers depend on.
     """
-    processor = platform.processor()
-    if not processor and os.path.exists("/proc/cpuinfo"):
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-        processor = names[0] if names else ""
+    cpuinfo = _cpuinfo()
+    processor = platform.processor() or cpuinfo.get("model name", "")
     processor = processor or platform.machine()  # e.g. ARM's cpuinfo has no model name: the architecture at least
+    details = {key: cpuinfo[key] for key in ("cpu family", "model", "stepping", "cpu MHz", "cache size") if key in cpuinfo}
     versions: dict[str, str | None] = {"python": platform.python_version()}
     for package in ("sb3-dvpmc", "torch", "stable-baselines3", "sb3-contrib", "gymnasium", "mujoco", "numpy"):
         try:
             versions[package] = importlib.metadata.version(package)
         except importlib.metadata.PackageNotFoundError:
             versions[package] = None
-    return {"machine": platform.platform(), "processor": processor, "cpu_count": os.cpu_count(), "versions": versions}
+    return {
+        "machine": platform.platform(),
+        "processor": processor,
+        "processor_details": details,
+        "cpu_count": os.cpu_count(),
+        "versions": versions,
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> None:
