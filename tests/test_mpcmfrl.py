@@ -193,6 +193,14 @@ def test_plan_scores_by_eq6_and_selects_by_eq7(horizon, terminal_value):
 # -------------------------------------------------------- lookahead with the true LQ model
 
 
+def evaluate_from_fixed_starts(model: MPCMFRL) -> float:
+    """Mean return of 10 deterministic LQ episodes from the same start states at every call."""
+    env = Monitor(LQEnv())
+    env.reset(seed=100)
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=10, deterministic=True)
+    return float(mean)
+
+
 def test_lookahead_with_the_true_lq_model_beats_the_base_policy():
     model = MPCMFRL(
         "MlpPolicy",
@@ -204,15 +212,9 @@ def test_lookahead_with_the_true_lq_model_beats_the_base_policy():
         **tiny_mpcmfrl_kwargs(horizon=5, n_samples=32, n_elites=4),
     )
 
-    def evaluate() -> float:
-        env = Monitor(LQEnv())
-        env.reset(seed=100)  # the same start states for both evaluations
-        mean, _ = evaluate_policy(model, env, n_eval_episodes=10, deterministic=True)
-        return mean
-
-    lookahead_return = evaluate()
+    lookahead_return = evaluate_from_fixed_starts(model)
     model.set_acting(lookahead=False)
-    base_return = evaluate()
+    base_return = evaluate_from_fixed_starts(model)
     # The untrained policy barely acts (cost ~160 per episode); planning with the true model and
     # policy-guided samples should at least halve the cost (it reaches ~10).
     assert base_return < 0 and lookahead_return < 0
@@ -244,17 +246,11 @@ def test_planner_lookahead_with_the_true_lq_model_beats_the_base_policy(sampler,
         **tiny_mpcmfrl_kwargs(horizon=5, n_samples=32, n_elites=4),
     )
 
-    def evaluate() -> float:
-        env = Monitor(LQEnv())
-        env.reset(seed=100)  # the same start states for every evaluation
-        mean, _ = evaluate_policy(model, env, n_eval_episodes=10, deterministic=True)
-        return mean
-
-    planner_return = evaluate()
+    planner_return = evaluate_from_fixed_starts(model)
     model.set_acting(sampler="uniform", planner_kwargs={})
-    uniform_return = evaluate()
+    uniform_return = evaluate_from_fixed_starts(model)
     model.set_acting(lookahead=False)
-    base_return = evaluate()
+    base_return = evaluate_from_fixed_starts(model)
     assert base_return < 0 and planner_return < 0
     # As the policy-guided lookahead (see above): at least half the cost of the untrained policy,
     # and optimising the sequences does no worse than the same number of uniform samples.
