@@ -17,11 +17,12 @@ Pendulum-v1:
   learning_starts: 500
   horizon: 10
 
-# DVPMC's defaults to 100k steps against SAC but the CEM's initial std, 0.5 (it wins here, not on Hopper or Walker2d).
-# docs/benchmarks.md, "At 100k env steps: the CEM's initial std 0.5 on HalfCheetah-v5, beside SAC"
+# DVPMC's defaults to 100k steps but the CEM's initial std 0.5 and the 5-step model loss (each ahead on every seed here).
+# docs/benchmarks.md, "At 100k env steps: the multi-step model loss on HalfCheetah-v5"
 HalfCheetah-v5:
   policy: 'MlpPolicy'
   n_timesteps: !!float 1e5
+  model_loss_steps: 5
   planner_kwargs:
     init_std: 0.5
 
@@ -31,11 +32,12 @@ Hopper-v5:
   policy: 'MlpPolicy'
   n_timesteps: !!float 1e5
 
-# DVPMC's defaults to 100k steps against SAC, the locomotion benchmark's budget.
-# docs/benchmarks.md, "Walker2d-v5 at 100k env steps"
+# DVPMC's defaults to 100k steps against SAC but the 5-step model loss (ahead on all 5 seeds over 50k-100k here).
+# docs/benchmarks.md, "At 100k env steps: the multi-step model loss on Walker2d-v5"
 Walker2d-v5:
   policy: 'MlpPolicy'
   n_timesteps: !!float 1e5
+  model_loss_steps: 5
 
 # Sparse goal-based reaching with SB3's HerReplayBuffer and gamma 0.95, as in RL Zoo's HER settings.
 # docs/benchmarks.md, "DVPMC + HER with gamma=0.95 (the hyperparams/dvpmc.yml entry)"

@@ -100,6 +100,7 @@ def hyperparams(row: str, env_id: str, overrides: dict[str, Any]) -> tuple[str, 
     zoo.check_hyperparams_keys(ALGOS[name], env_id, settings, config, set(overrides), custom_flag="--algo-kwargs")
     if ALGOS[name] == "dvpmc":
         _check_dvpmc_planner(row, env_id, settings, config, overrides)
+        _check_dvpmc_model_loss(row, env_id, settings, config, overrides)
     return ALGOS[name], settings, config
 
 
@@ -118,6 +119,23 @@ def _check_dvpmc_planner(row: str, env_id: str, settings: dict[str, Any], config
         hint = ""
         if "planner" in overrides and "planner_kwargs" not in overrides:
             hint = f" (from the entry); a row that changes 'planner' gives the planner_kwargs of {acting['planner']!r} too"
+        raise ValueError(f"{row!r} on {env_id}, settings of {config} with --algo-kwargs: {error}{hint}") from error
+
+
+def _check_dvpmc_model_loss(row: str, env_id: str, settings: dict[str, Any], config: str, overrides: dict[str, Any]) -> None:
+    # An entry's model_loss_steps > 1 (HalfCheetah-v5, Walker2d-v5) trains the deterministic model
+    # only: a row that switches to the ensemble must learn so before any run trains.
+    from sb3_dvpmc.dvpmc.dvpmc import DVPMC, check_model_loss_settings
+
+    defaults = inspect.signature(DVPMC).parameters
+    keys = ("model_loss_steps", "model_loss_decay", "dynamics_model")
+    steps, decay, dynamics = (settings.get(key, defaults[key].default) for key in keys)
+    try:
+        check_model_loss_settings(steps, decay, dynamics)
+    except ValueError as error:
+        hint = ""
+        if "dynamics_model" in overrides and "model_loss_steps" not in overrides:
+            hint = " (from the entry); a row that sets 'dynamics_model' gives model_loss_steps=1 too"
         raise ValueError(f"{row!r} on {env_id}, settings of {config} with --algo-kwargs: {error}{hint}") from error
 
 

@@ -71,6 +71,24 @@ def check_plan_noise(plan_noise_scale: float, settings: PlannerSettings) -> None
         )
 
 
+def check_model_loss_settings(model_loss_steps: Any, model_loss_decay: Any, dynamics_model: str) -> None:
+    """
+    Refuse DVPMC's multi-step model loss where it cannot train: bad steps or decay, or more than
+    one step with a dynamics model other than the deterministic one.
+
+    :raises ValueError: ``"Invalid DVPMC hyperparameter name=value: requirement"``.
+    """
+    try:
+        check_model_loss_steps(model_loss_steps, model_loss_decay)
+    except ValueError as error:
+        raise ValueError(f"Invalid DVPMC hyperparameter {error}") from error
+    if model_loss_steps > 1 and dynamics_model != "deterministic":
+        raise ValueError(
+            f"Invalid DVPMC hyperparameter model_loss_steps={model_loss_steps!r}: the multi-step loss trains "
+            f"dynamics_model='deterministic' only, not {dynamics_model!r} (whose members are fitted by their own likelihood)"
+        )
+
+
 def dvpmc_planner_settings(acting: dict[str, Any]) -> PlannerSettings:
     """
     The planner settings of DVPMC's acting settings ``planner``, ``horizon``, ``population_size``,
@@ -574,16 +592,7 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
         freq = params["model_train_freq"]
         if not (freq == "episode" or (is_int(freq) and freq >= 1)):
             raise bad("model_train_freq", "it must be an integer >= 1 (env steps) or 'episode'")
-        try:
-            check_model_loss_steps(params["model_loss_steps"], params["model_loss_decay"])
-        except ValueError as error:
-            raise ValueError(f"Invalid DVPMC hyperparameter {error}") from error
-        if params["model_loss_steps"] > 1 and params["dynamics_model"] != "deterministic":
-            raise bad(
-                "model_loss_steps",
-                f"the multi-step loss trains dynamics_model='deterministic' only, not {params['dynamics_model']!r} "
-                "(whose members are fitted by their own likelihood)",
-            )
+        check_model_loss_settings(params["model_loss_steps"], params["model_loss_decay"], params["dynamics_model"])
         if not 0.0 <= params["validation_fraction"] < 1.0:
             raise bad("validation_fraction", "it must be in [0, 1)")
         if not 0.0 <= params["gamma"] <= 1.0:
