@@ -319,7 +319,7 @@ def test_a_row_that_switches_to_the_ensemble_needs_the_one_step_model_loss(tmp_p
     err = capsys.readouterr().err
     assert "model_loss_steps=5: the multi-step loss trains dynamics_model='deterministic' only" in err
     assert "a row that sets 'dynamics_model' gives model_loss_steps=1 too" in err
-    assert not tmp_path.exists() or not (tmp_path / "runs").exists()
+    assert not (tmp_path / "runs").exists()
     given = parse_args([*argv, '{"dvpmc-ens": {"dynamics_model": "ensemble", "model_loss_steps": 1}}'])
     settings = protocol.hyperparams("dvpmc-ens", "Walker2d-v5", given.algo_kwargs["dvpmc-ens"])[1]
     assert (settings["dynamics_model"], settings["model_loss_steps"]) == ("ensemble", 1)
