@@ -7,7 +7,7 @@ import dataclasses
 import inspect
 import os
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cache, partial
@@ -99,44 +99,37 @@ def hyperparams(row: str, env_id: str, overrides: dict[str, Any]) -> tuple[str, 
     zoo.register()
     zoo.check_hyperparams_keys(ALGOS[name], env_id, settings, config, set(overrides), custom_flag="--algo-kwargs")
     if ALGOS[name] == "dvpmc":
-        _check_dvpmc_planner(row, env_id, settings, config, overrides)
-        _check_dvpmc_model_loss(row, env_id, settings, config, overrides)
+        _check_dvpmc_settings(row, env_id, settings, config, overrides)
     return ALGOS[name], settings, config
 
 
-def _check_dvpmc_planner(row: str, env_id: str, settings: dict[str, Any], config: str, overrides: dict[str, Any]) -> None:
-    # An entry's planner_kwargs belong to its planner: a row that switches the planner (say to MPPI on
-    # HalfCheetah-v5, whose entry sets the CEM's init_std) must learn so before any run trains.
-    from sb3_dvpmc.dvpmc.dvpmc import ACTING_KEYS, DVPMC, dvpmc_planner_settings
+def _check_dvpmc_settings(row: str, env_id: str, settings: dict[str, Any], config: str, overrides: dict[str, Any]) -> None:
+    # An entry's settings may hold only with the rest of the entry: its planner_kwargs belong to its
+    # planner (HalfCheetah-v5 sets the CEM's init_std, which MPPI does not have), and its
+    # model_loss_steps > 1 to the deterministic model (HalfCheetah-v5, Walker2d-v5). A row that
+    # switches the planner or the model must learn so before any run trains.
+    from sb3_dvpmc.dvpmc.dvpmc import ACTING_KEYS, DVPMC, check_model_loss_settings, dvpmc_planner_settings
 
     defaults = inspect.signature(DVPMC).parameters
-    acting = {key: settings.get(key, defaults[key].default) for key in ACTING_KEYS}
-    if acting["planner_kwargs"] is not None and not isinstance(acting["planner_kwargs"], dict):
-        return  # a "dict(...)" string, evaluated when the Zoo builds the model, which checks it then
-    try:
-        dvpmc_planner_settings(acting)
-    except ValueError as error:
-        hint = ""
-        if "planner" in overrides and "planner_kwargs" not in overrides:
-            hint = f" (from the entry); a row that changes 'planner' gives the planner_kwargs of {acting['planner']!r} too"
-        raise ValueError(f"{row!r} on {env_id}, settings of {config} with --algo-kwargs: {error}{hint}") from error
+    value = {key: settings.get(key, param.default) for key, param in defaults.items()}
 
+    def check(run: Callable[[], object], switched: str, follower: str, fix: str) -> None:
+        try:
+            run()
+        except ValueError as error:
+            hint = ""
+            if switched in overrides and follower not in overrides:
+                hint = f" (from the entry); a row that sets {switched!r} gives {fix} too"
+            raise ValueError(f"{row!r} on {env_id}, settings of {config} with --algo-kwargs: {error}{hint}") from error
 
-def _check_dvpmc_model_loss(row: str, env_id: str, settings: dict[str, Any], config: str, overrides: dict[str, Any]) -> None:
-    # An entry's model_loss_steps > 1 (HalfCheetah-v5, Walker2d-v5) trains the deterministic model
-    # only: a row that switches to the ensemble must learn so before any run trains.
-    from sb3_dvpmc.dvpmc.dvpmc import DVPMC, check_model_loss_settings
-
-    defaults = inspect.signature(DVPMC).parameters
-    keys = ("model_loss_steps", "model_loss_decay", "dynamics_model")
-    steps, decay, dynamics = (settings.get(key, defaults[key].default) for key in keys)
-    try:
-        check_model_loss_settings(steps, decay, dynamics)
-    except ValueError as error:
-        hint = ""
-        if "dynamics_model" in overrides and "model_loss_steps" not in overrides:
-            hint = " (from the entry); a row that sets 'dynamics_model' gives model_loss_steps=1 too"
-        raise ValueError(f"{row!r} on {env_id}, settings of {config} with --algo-kwargs: {error}{hint}") from error
+    acting = {key: value[key] for key in ACTING_KEYS}
+    # A "dict(...)" string of planner_kwargs is evaluated when the Zoo builds the model, which checks it then.
+    if acting["planner_kwargs"] is None or isinstance(acting["planner_kwargs"], dict):
+        fix = f"the planner_kwargs of {acting['planner']!r}"
+        check(lambda: dvpmc_planner_settings(acting), "planner", "planner_kwargs", fix)
+    steps, decay, dynamics = value["model_loss_steps"], value["model_loss_decay"], value["dynamics_model"]
+    fix = "model_loss_steps=1"
+    check(lambda: check_model_loss_settings(steps, decay, dynamics), "dynamics_model", "model_loss_steps", fix)
 
 
 def env_kwargs(row: str, env_id: str, overrides: dict[str, Any]) -> dict[str, Any]:
