@@ -32,7 +32,7 @@ Hopper-v5:
   policy: 'MlpPolicy'
   n_timesteps: !!float 1e5
 
-# DVPMC's defaults to 100k steps against SAC but the 5-step model loss (ahead on all 6 seeds over 50k-100k here).
+# DVPMC's defaults to 100k steps against SAC but the 5-step model loss (ahead on all 7 seeds over 50k-100k here).
 # docs/benchmarks.md, "At 100k env steps: the multi-step model loss on Walker2d-v5"
 Walker2d-v5:
   policy: 'MlpPolicy'
