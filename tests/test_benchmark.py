@@ -4,6 +4,7 @@ import csv
 import importlib.metadata
 import json
 import math
+import multiprocessing
 import os
 import shutil
 from pathlib import Path
@@ -149,6 +150,29 @@ def test_a_claim_of_a_dead_process_is_taken_over(tmp_path):
     assert runs.claim(path) and not runs.claim(path)  # this process holds it
     Path(path).write_text("999999999")  # no such process
     assert runs.claim(path)
+
+
+def _claim_at_once(barrier: Any, path: str, results: Any) -> None:
+    barrier.wait()  # all processes claim at the same moment
+    results.put(runs.claim(path))
+
+
+@pytest.mark.skipif("fork" not in multiprocessing.get_all_start_methods(), reason="needs fork")
+def test_processes_claiming_a_run_at_once_get_it_once(tmp_path):
+    # Before claims were linked into place with their owner written, a process could read a claim
+    # created a moment before, still empty, take it for a dead process's and run the same seed too.
+    ctx = multiprocessing.get_context("fork")
+    for run in range(20):
+        path = str(tmp_path / "runs" / f"x_seed{run}.claim")
+        barrier, results = ctx.Barrier(4), ctx.Queue()
+        procs = [ctx.Process(target=_claim_at_once, args=(barrier, path, results)) for _ in range(4)]
+        for proc in procs:
+            proc.start()
+        owners = sum(results.get(timeout=30) for _ in procs)
+        for proc in procs:
+            proc.join()
+        assert owners == 1, f"run {run} was claimed by {owners} processes"
+    assert sorted(os.listdir(tmp_path / "runs")) == sorted(f"x_seed{run}.claim" for run in range(20))
 
 
 def test_goal_checkpoints_report_the_success_rate(tmp_path):

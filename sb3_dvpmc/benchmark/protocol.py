@@ -398,6 +398,9 @@ def run_one(cfg: RunConfig) -> tuple[str, bool]:
     claim_path = runs.run_path(cfg.out_dir, cfg.algo, cfg.seed, ".claim")
     if os.path.exists(paths[0]) or not runs.claim(claim_path):
         return paths[0], False  # finished already, or being run by another benchmark process on the same folder
+    if os.path.exists(paths[0]):  # it finished while this process was claiming it
+        os.remove(claim_path)
+        return paths[0], False
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 

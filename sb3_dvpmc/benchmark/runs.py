@@ -4,6 +4,7 @@ every evaluation and renamed to ``.csv`` when the run is complete, with the run'
 a ``.claim`` file names the process running it, so several benchmark commands can share one folder.
 """
 
+import contextlib
 import csv
 import json
 import os
@@ -26,29 +27,70 @@ def run_path(out_dir: str, name: str, seed: int, suffix: str = ".csv") -> str:
     return os.path.join(out_dir, "runs", f"{name}_seed{seed}{suffix}")
 
 
+def _claim_owner(path: str) -> str | None:
+    """The process id written in a claim file, or ``None`` if the file is gone."""
+    try:
+        with open(path) as f:
+            return f.read().strip()
+    except FileNotFoundError:
+        return None
+
+
+def _is_alive(owner: str) -> bool:
+    """Whether the process of a claim's owner id still runs (an unreadable id counts as dead)."""
+    try:
+        os.kill(int(owner), 0)
+    except (ValueError, ProcessLookupError):
+        return False
+    except PermissionError:
+        return True  # it runs, under another user
+    return True
+
+
 def claim(path: str) -> bool:
     """Atomically claim a run for this process, taking over the claim of a process that died.
+
+    The claim file is written under a name of this process first and then hard-linked into place,
+    so it never exists without its owner's id: two processes starting at the same moment cannot
+    both read an empty claim, take it for a dead one's and run the same seed into one run file.
 
     :param path: The claim file.
     :return: Whether this process now owns the run.
     """
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    for _ in range(2):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            with open(path) as f:
-                owner = f.read().strip()
+    pid = str(os.getpid())
+    own = f"{path}.{pid}.claim"
+    with open(own, "w") as f:
+        f.write(pid)
+    try:
+        for _ in range(3):
             try:
-                os.kill(int(owner), 0)
-                return False  # its owner is alive
-            except (ValueError, ProcessLookupError):
-                os.remove(path)
+                os.link(own, path)
+                return True
+            except FileExistsError:
+                pass
+            owner = _claim_owner(path)
+            if owner is None:
+                continue  # released meanwhile
+            if _is_alive(owner):
+                return False
+            # Its owner died: move the stale claim aside (only one process can) and claim afresh.
+            stale = f"{path}.{pid}.stale.claim"
+            try:
+                os.replace(path, stale)
+            except FileNotFoundError:
                 continue
-        with os.fdopen(fd, "w") as f:
-            f.write(str(os.getpid()))
-        return True
-    return False
+            moved = _claim_owner(stale)
+            if moved is not None and moved != owner and _is_alive(moved):
+                # Another process claimed it afresh in between: give its claim back.
+                with contextlib.suppress(FileExistsError):
+                    os.link(stale, path)
+                os.remove(stale)
+                return False
+            os.remove(stale)
+        return False
+    finally:
+        os.remove(own)
 
 
 def append_row(path: str, row: dict[str, Any]) -> None:
