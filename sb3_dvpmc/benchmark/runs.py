@@ -43,7 +43,7 @@ def _is_alive(owner: str) -> bool:
     except (ValueError, ProcessLookupError):
         return False
     except PermissionError:
-        return True  # it runs, under another user
+        pass  # it runs, under another user
     return True
 
 
@@ -80,9 +80,8 @@ def claim(path: str) -> bool:
                 os.replace(path, stale)
             except FileNotFoundError:
                 continue
-            moved = _claim_owner(stale)
-            if moved is not None and moved != owner and _is_alive(moved):
-                # Another process claimed it afresh in between: give its claim back.
+            if _claim_owner(stale) != owner:
+                # Another process took the run over in between: give its claim back.
                 with contextlib.suppress(FileExistsError):
                     os.link(stale, path)
                 os.remove(stale)
