@@ -308,6 +308,7 @@ def test_labelled_rows_build_their_algorithm_with_their_own_settings():
         (["--algos", "dvpmc", "--algo-kwargs", '{"dvpmc": {"horizn": 3}}'], "['horizn'] given with --algo-kwargs"),
         (["--stop-at-threshold"], "--stop-at-threshold needs --threshold"),
         (["--seeds", "0"], "must be >= 1"),
+        (["--first-seed", "-1"], "--first-seed must be >= 0, not -1"),
         (["--algos", "td3", "mpcmfrl", "--resumable"], "--resumable supports the rows of ['dvpmc', 'sac', 'td3']"),
         (
             ["--algos", "dvpmc", "--algo-kwargs", '{"dvpmc": {"planner_kwargs": {"noise_std": 0.3}}}'],
@@ -405,6 +406,14 @@ def test_each_run_records_its_own_command_and_the_folder_keeps_its_first(tmp_pat
     # The settings it was built with, as the row's hyperparams/ entry (or the policy alone) gives them.
     built_with = command("runs/td3_seed1.json")["hyperparams"]
     assert built_with["policy"] == "MlpPolicy" and built_with == protocol.hyperparams("td3", "Pendulum-v1", {})[1]
+
+
+def test_first_seed_runs_the_seeds_from_it_on(tmp_path):
+    argv = ["--env", "Pendulum-v1", "--algos", "td3", "--seeds", "1", "--first-seed", "2", "--budget", "100"]
+    main([*argv, "--eval-freq", "100", "--eval-episodes", "1", "--workers", "1", "--out", str(tmp_path)])
+    assert sorted(p.name for p in (tmp_path / "runs").glob("*.csv")) == ["td3_seed2.csv"]
+    with open(tmp_path / "runs" / "td3_seed2.csv") as f:
+        assert [r["seed"] for r in csv.DictReader(f)] == ["2"]
 
 
 def test_evaluation_envs_get_the_rows_env_kwargs(tmp_path):

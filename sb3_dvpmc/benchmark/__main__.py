@@ -21,7 +21,8 @@ complete, so an interrupted benchmark resumes with the runs it has not finished;
 from step 0, unless ``--resumable`` kept a checkpoint of their agent and replay buffer at every
 evaluation (DVPMC, SAC and TD3 rows; :mod:`sb3_dvpmc.benchmark.resume`), from which they go on. Training wall-clock
 excludes evaluation time. Each finished run's ``<algo>_seed<k>.json`` holds its action latency and
-the command that ran it; ``command.json`` keeps the first command run on the folder. ``summary.csv``,
+the command that ran it; ``command.json`` keeps the first command run on the folder. ``--first-seed``
+adds seeds to a folder from another number than 0 (``--seeds 2 --first-seed 2``: seeds 2 and 3). ``summary.csv``,
 ``summary.md`` (median [range] and IQM [95% bootstrap CI] over seeds) and ``learning_curve.png`` are
 rebuilt from all run files. ``--save-models`` keeps the
 agent of every evaluation and ``--save-datasets`` each run's transitions, for later studies
@@ -64,7 +65,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--env", required=True, help="Gymnasium env id, e.g. InvertedPendulum-v5")
     parser.add_argument("--algos", nargs="+", default=["dvpmc", "sac", "td3"], help=", ".join(ALGOS))
-    parser.add_argument("--seeds", type=int, default=5, help="number of seeds, 0..n-1")
+    parser.add_argument("--seeds", type=int, default=5, help="number of seeds, from --first-seed on")
+    parser.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="the first seed (default 0): --seeds n runs seeds first..first+n-1, e.g. to add seeds to a folder",
+    )
     parser.add_argument("--budget", type=int, default=10_000, help="env steps per run (same for all algos)")
     parser.add_argument("--eval-freq", type=int, default=500)
     parser.add_argument("--eval-episodes", type=int, default=5)
@@ -103,6 +110,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if min(args.seeds, args.budget, args.eval_freq, args.eval_episodes) < 1:
         parser.error("--seeds, --budget, --eval-freq and --eval-episodes must be >= 1")
+    if args.first_seed < 0:
+        parser.error(f"--first-seed must be >= 0, not {args.first_seed}")
     if args.stop_at_threshold and args.threshold is None:
         parser.error("--stop-at-threshold needs --threshold")
     if args.resumable and not args.summarize_only:
@@ -186,7 +195,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             RunConfig(algo, seed, args.env, args.budget, args.eval_freq, args.eval_episodes, out_dir,
                       args.algo_kwargs.get(algo, {}), args.save_models, stop_at, args.save_datasets, command,
                       args.resumable)  # fmt: skip
-            for seed in range(args.seeds)  # seed-major, so every algorithm has results early
+            for seed in range(args.first_seed, args.first_seed + args.seeds)  # seed-major: every algorithm has results early
             for algo in args.algos
             if (algo, seed) not in done
         ]
