@@ -314,12 +314,13 @@ def test_invalid_model_settings_are_rejected_before_any_env_is_built(kwargs, mat
         (
             "cem",
             {"temperature": 1.0},
-            r"unknown keys \['temperature'\]; 'cem' accepts \['init_std', 'min_std', 'noise_beta', 'smoothing'\]",
+            r"unknown keys \['temperature'\]; 'cem' accepts "
+            r"\['init_std', 'min_std', 'noise_beta', 'replan_interval', 'smoothing'\]",
         ),
         (
             "mppi",
             {"init_std": 0.5},
-            r"unknown keys \['init_std'\]; 'mppi' accepts \['noise_std', 'smoothing', 'temperature'\]",
+            r"unknown keys \['init_std'\]; 'mppi' accepts \['noise_std', 'replan_interval', 'smoothing', 'temperature'\]",
         ),
         # DVPMC's own settings are set once, as DVPMC(n_elites=...), whatever the planner.
         ("mppi", {"n_elites": 3}, r"\['n_elites'\] are DVPMC parameters"),

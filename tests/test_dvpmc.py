@@ -583,3 +583,53 @@ def test_acting_keys_are_the_models_acting_settings():
 
     model = DVPMC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_dvpmc_kwargs())
     assert sorted(ACTING_KEYS) == sorted(model.acting_settings())
+
+
+def test_replan_interval_plans_every_k_steps_in_training_and_predict(tmp_path):
+    # Two envs, one plan every 3 env steps: one batched plan per 3 training steps, and predict()
+    # with the state it returned plans as rarely; saving keeps the setting and the count.
+    venv = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
+    model = DVPMC("MlpPolicy", venv, seed=0, planner_kwargs={"replan_interval": 3}, **tiny_dvpmc_kwargs())
+    assert model.policy.planner.settings.replan_interval == 3
+    planner = model.policy.planner
+    optimize = planner._optimize
+    calls = []
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return optimize(*args, **kwargs)
+
+    planner._optimize = counting  # type: ignore[method-assign]
+    model.learn(200)  # 100 steps of each env: 25 random, then 75 planned; Pendulum's episodes are longer
+    assert len(calls) == 25
+    assert model._planner_state is not None and len(model._planner_state) == 3  # plan, action_std, steps_left
+
+    obs = venv.reset()
+    calls.clear()
+    state = None
+    actions = []
+    for _ in range(6):
+        action, state = model.predict(obs, state=state, deterministic=True)
+        actions.append(action)
+    assert len(calls) == 2
+    # Without the state, every call plans from scratch (SB3's stateless interface).
+    model.predict(obs, deterministic=True)
+    assert len(calls) == 3
+
+    model.save(tmp_path / "model.zip")
+    loaded = DVPMC.load(tmp_path / "model.zip")
+    assert loaded.planner_kwargs == {"replan_interval": 3}
+    assert loaded.policy.planner.settings.replan_interval == 3
+    state = None
+    for action in actions:
+        loaded_action, state = loaded.predict(obs, state=state, deterministic=True)
+        np.testing.assert_allclose(loaded_action, action, atol=1e-6)
+    # Back to planning at every step.
+    loaded.set_acting(planner_kwargs={})
+    _, state = loaded.predict(obs, deterministic=True)
+    assert len(state) == 2
+
+
+def test_replan_interval_longer_than_the_horizon_is_refused():
+    with pytest.raises(ValueError, match=r"Invalid DVPMC hyperparameter replan_interval=4: .*between 1 and horizon=3"):
+        DVPMC("MlpPolicy", "Pendulum-v1", planner_kwargs={"replan_interval": 4}, **tiny_dvpmc_kwargs(horizon=3))

@@ -830,6 +830,7 @@ def test_invalid_base_algo_is_rejected(base_algo, match):
             r"planner_kwargs=.*unknown keys \['n_elites'\].*'mppi' accepts",
         ),
         ({"sampler": "policy", "planner_kwargs": {"n_iterations": 2}}, r"planner_kwargs=.*sampler='policy' does not"),
+        ({"sampler": "cem", "planner_kwargs": {"replan_interval": 2}}, r"planner_kwargs=.*no replan_interval \(DVPMC has\)"),
         ({"sampler": "cem", "planner_kwargs": [("n_iterations", 2)]}, r"planner_kwargs=.*it must be a dict"),
         ({"selection": "max"}, r"selection='max'"),
         ({"policy_proposals": 4}, r"policy_proposals=4: only the planner samplers .* not 'policy'"),

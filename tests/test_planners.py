@@ -908,3 +908,95 @@ def test_a_memory_without_action_std_plans_as_one_with_any(name):
     other, other_new = planner.plan(th.zeros(2, 1), score, odd, generator=seeded(1))
     assert th.equal(action, other)
     assert all(th.equal(new[key], other_new[key]) for key in new)
+
+
+class CountingScore:
+    """A per-env quadratic score that counts the populations it scores (one call per planner iteration)."""
+
+    def __init__(self, targets: th.Tensor) -> None:
+        self.score = per_env_quadratic(targets)
+        self.calls = 0
+
+    def __call__(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        self.calls += 1
+        return self.score(obs, actions)
+
+
+@pytest.mark.parametrize("name", ALL_PLANNERS)
+def test_replan_interval_executes_the_plan_open_loop_between_plans(name):
+    horizon, interval = 4, 3
+    planner = make_planner(small_planner(name, horizon=horizon).settings.replace(replan_interval=interval), 2)
+    every_step = small_planner(name, horizon=horizon)
+    score = CountingScore(th.rand(2, horizon, 2, generator=seeded(5)) * 1.6 - 0.8)
+    obs = th.zeros(2, 1)
+    memory = None
+    plans = []
+    actions = []
+    for step in range(2 * interval + 1):
+        calls = score.calls
+        action, memory = planner.plan(obs, score, memory, generator=seeded(step))
+        actions.append(action)
+        planned = score.calls > calls
+        # A plan on steps 0, k, 2k only; none in between.
+        assert planned == (step % interval == 0)
+        assert th.equal(memory["steps_left"], th.full((2,), float(interval - 1 - step % interval)))
+        if planned:
+            plans.append(memory["plan"])
+    # The first plan is the one an every-step planner makes from the same arguments ...
+    first, first_memory = every_step.plan(obs, score, None, generator=seeded(0))
+    th.testing.assert_close(actions[0], first, atol=0.0, rtol=0.0)
+    # ... and the next actions are its next actions, one per step.
+    for step in (1, 2):
+        th.testing.assert_close(actions[step], first_memory["plan"][:, step - 1], atol=0.0, rtol=0.0)
+    # The next plan starts from what is left of the last one (for the planners with a warm start).
+    if name != "random":
+        spy = SpyCEM(2, CEMSettings(horizon=horizon, population_size=20, n_elites=4, replan_interval=interval))
+        memory = None
+        for step in range(interval + 1):
+            _, memory = spy.plan(obs, score, memory, generator=seeded(step))
+        assert len(spy.init_means) == 2
+        left = spy.results[0].clamp(-1.0, 1.0)[:, interval:]
+        th.testing.assert_close(spy.init_means[1][:, : horizon - interval], left, atol=0.0, rtol=0.0)
+        assert th.equal(spy.init_means[1][:, horizon - interval :], th.zeros(2, interval, 2))
+
+
+def test_replan_interval_keeps_each_envs_own_count():
+    # Env 1 resets after two steps: it plans at once and then keeps its own rhythm, and env 0 its own.
+    planner = make_planner("cem", 2, horizon=4, population_size=20, n_elites=4, n_iterations=1, replan_interval=3)
+    score = CountingScore(th.full((2, 4, 2), 0.5))
+    obs = th.zeros(2, 1)
+    _, memory = planner.plan(obs, score, None, generator=seeded(0))
+    _, memory = planner.plan(obs, score, memory, generator=seeded(1))
+    before = {key: value.clone() for key, value in memory.items()}
+    memory = planner.forget(memory, th.tensor([False, True]))
+    calls = score.calls
+    action, after = planner.plan(obs, score, memory, generator=seeded(2))
+    assert score.calls == calls + 1  # env 1 plans, in one batched call for both envs
+    assert th.equal(after["steps_left"], th.tensor([0.0, 2.0]))
+    # Env 0 executes its stored plan's next action and moves its memory on, as if nothing else had happened.
+    assert th.equal(action[0], before["plan"][0, 0])
+    assert th.equal(after["plan"][0, :-1], before["plan"][0, 1:])
+    assert th.equal(after["plan"][0, -1], th.zeros(2))
+    assert not th.equal(after["plan"][1], before["plan"][1])
+    # Next step: env 0 is due, env 1 is not.
+    action, again = planner.plan(obs, score, after, generator=seeded(3))
+    assert th.equal(again["steps_left"], th.tensor([2.0, 1.0]))
+    assert th.equal(action[1], after["plan"][1, 0])
+    assert list(again) == list(planner.initial_memory(1))
+
+
+def test_icem_kept_elites_move_on_between_plans():
+    settings = ICEMSettings(horizon=3, population_size=30, n_elites=6, n_iterations=2, replan_interval=2)
+    planner = ICEMPlanner(2, settings)
+    _, memory = planner.plan(th.zeros(2, 1), per_env_quadratic(INSIDE_TARGETS), generator=seeded())
+    assert memory["elites"][:, :, 1:].abs().sum() > 0.1 and memory["action_std"].abs().sum() > 0.01
+    _, between = planner.plan(th.zeros(2, 1), per_env_quadratic(INSIDE_TARGETS), memory, generator=seeded())
+    assert th.equal(between["elites"][:, :, :-1], memory["elites"][:, :, 1:])
+    assert th.equal(between["elites"][:, :, -1], th.zeros(2, settings.n_keep, 2))
+    assert th.equal(between["action_std"], memory["action_std"])
+
+
+@pytest.mark.parametrize("interval", [0, 5, 1.5, True])
+def test_replan_interval_must_fit_the_horizon(interval):
+    with pytest.raises(ValueError, match=r"replan_interval=.*between 1 and horizon=4"):
+        planner_settings("cem", horizon=4, replan_interval=interval)

@@ -27,7 +27,9 @@ from sb3_dvpmc.common.utils import is_finite_number
 ScoreFn = Callable[[th.Tensor, th.Tensor], th.Tensor]
 
 #: What a planner carries from one env step to the next: ``{"plan": (n_envs, horizon, action_dim)}``
-#: (the warm start, in ``[-1, 1]``), plus ``{"elites": (n_envs, n_keep, horizon, action_dim)}`` for iCEM.
+#: (the warm start, in ``[-1, 1]``), plus ``{"elites": (n_envs, n_keep, horizon, action_dim)}`` for iCEM
+#: and ``{"steps_left": (n_envs,)}`` (the actions still to execute before the next plan) with
+#: ``replan_interval > 1``.
 PlannerMemory = dict[str, th.Tensor]
 
 
@@ -62,14 +64,21 @@ class PlannerSettings:
     keys, and every instance is validated when it is made.
 
     :param horizon: Planning horizon H (number of actions per sequence), at least 1.
+    :param replan_interval: Env steps per plan, between 1 and ``horizon`` (default 1: plan at every
+        step, as MPC does). With k > 1 a plan's first k actions are executed one per step, open loop,
+        and the next plan starts from what is left of it (see :meth:`BasePlanner.plan`).
     """
 
     #: Name of the planner in :data:`PLANNERS`.
     name: ClassVar[str] = ""
     horizon: int = 10
+    replan_interval: int = 1
 
     def __post_init__(self) -> None:
         _check_int("horizon", self.horizon)
+        if not _is_int(self.replan_interval) or not 1 <= self.replan_interval <= self.horizon:
+            requirement = f"it must be an integer between 1 and horizon={self.horizon} (the actions one plan holds)"
+            raise _bad("replan_interval", self.replan_interval, requirement)
 
     @classmethod
     def keys(cls) -> list[str]:
@@ -279,11 +288,19 @@ class BasePlanner(ABC):
     sequences (for instance drawn from a learned policy) that are scored in every iteration in place
     of as many random samples, so the cost of a plan does not change.
 
+    With ``settings.replan_interval`` k > 1 an env plans only every k steps: in between, the next
+    action of its last plan is executed and the memory moves one step on, with no model call. Envs
+    keep their own count in the memory's ``"steps_left"``, and a reset env plans at once.
+
     :param action_dim: Size of the action.
     :param settings: The planner's validated settings.
     """
 
     settings: PlannerSettings
+
+    #: The memory entries that hold action sequences, with their time dimension: shifted by one step
+    #: at every env step, planned or not.
+    sequence_dims: ClassVar[dict[str, int]] = {"plan": 1}
 
     #: Whether the planner refits a sampling spread. Then its memory also holds ``"action_std"``,
     #: ``(n_envs, action_dim)``: the final standard deviation of the first action of the plan it just
@@ -296,6 +313,7 @@ class BasePlanner(ABC):
         self.action_dim = action_dim
         self.settings = settings
         self.horizon = settings.horizon
+        self._memory_keys = tuple(self.initial_memory(1))
 
     @abstractmethod
     def _optimize(
@@ -319,7 +337,15 @@ class BasePlanner(ABC):
         memory = {"plan": th.zeros(n_envs, self.horizon, self.action_dim, device=device)}
         if self.adapts_spread:
             memory["action_std"] = th.zeros(n_envs, self.action_dim, device=device)
+        if self.settings.replan_interval > 1:
+            memory["steps_left"] = th.zeros(n_envs, device=device)
         return memory
+
+    def replans(self, memory: PlannerMemory | None) -> bool:
+        """Whether :meth:`plan` with this memory plans for at least one env (``None``: fresh envs, which do)."""
+        if memory is None or self.settings.replan_interval == 1 or "steps_left" not in memory:
+            return True
+        return bool((memory["steps_left"] <= 0).any())
 
     def _check_proposals(self, proposals: Any, obs: th.Tensor) -> th.Tensor:
         n_envs = obs.shape[0]
@@ -349,8 +375,8 @@ class BasePlanner(ABC):
         checked = {}
         for key, initial in fresh.items():
             value = memory.get(key)
-            if value is None and key == "action_std":
-                value = initial  # an output only: nothing to warm-start from
+            if value is None and key in ("action_std", "steps_left"):
+                value = initial  # an output only, or no plan to go on with: plan now
             if value is None:
                 raise ValueError(f"The planner memory has no {key!r}; pass the state that predict() returned, or None")
             if value.shape[0] != obs.shape[0]:
@@ -382,7 +408,8 @@ class BasePlanner(ABC):
         :param proposals: Optional extra candidates ``(n_envs, K, horizon, action_dim)`` in the
             normalised action space (clamped to ``[-1, 1]``), scored in every iteration in place of
             K random samples; K must be at most :meth:`PlannerSettings.max_proposals`.
-        :return: First actions of the optimised plans ``(n_envs, action_dim)`` in ``[-1, 1]``, and
+        :return: First actions of the optimised plans ``(n_envs, action_dim)`` in ``[-1, 1]`` (with
+            ``replan_interval > 1``, the next actions of the last plans for envs not yet due), and
             the memory for the next env step.
         """
         memory = self._checked_memory(memory, obs)
@@ -390,10 +417,29 @@ class BasePlanner(ABC):
             proposals = self._check_proposals(proposals, obs)
             if proposals.shape[1] == 0:
                 proposals = None
+        interval = self.settings.replan_interval
+        if interval > 1:
+            reuse = memory["steps_left"] > 0
+            # Between plans: the stored plan's next action, and the memory one step on.
+            kept = {key: shift(value, self.sequence_dims[key]) if key in self.sequence_dims else value
+                    for key, value in memory.items() if key in self._memory_keys}
+            kept["steps_left"] = memory["steps_left"] - 1
+            if bool(reuse.all()):
+                return memory["plan"][:, 0], kept
         mean, extra = self._optimize(obs, memory, score_fn, generator, proposals)
         mean = mean.clamp(-1.0, 1.0)
         # Shift by one step for the next call; the new last step starts at the centre of the bounds.
-        return mean[:, 0], {"plan": shift(mean, dim=1), **extra}
+        planned = {"plan": shift(mean, dim=1), **extra}
+        if interval == 1:
+            return mean[:, 0], planned
+        planned["steps_left"] = th.full_like(memory["steps_left"], interval - 1)
+        # Each env takes the plan it is due for; the memory keeps the key order of initial_memory().
+        action = th.where(reuse[:, None], memory["plan"][:, 0], mean[:, 0])
+        merged = {}
+        for key in self._memory_keys:
+            mask = reuse.reshape(-1, *([1] * (planned[key].dim() - 1)))
+            merged[key] = th.where(mask, kept[key], planned[key])
+        return action, merged
 
     @staticmethod
     def forget(memory: PlannerMemory, done: th.Tensor) -> PlannerMemory:
@@ -671,6 +717,7 @@ class ICEMPlanner(BasePlanner):
 
     settings: ICEMSettings
     adapts_spread = True
+    sequence_dims: ClassVar[dict[str, int]] = {"plan": 1, "elites": 2}
 
     def initial_memory(self, n_envs: int, device: th.device | str = "cpu") -> PlannerMemory:
         memory = super().initial_memory(n_envs, device)  # "plan", "action_std": the order of plan()'s memory

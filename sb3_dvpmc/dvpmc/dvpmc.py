@@ -265,7 +265,10 @@ class DVPMC(ActingMixin, OffPolicyAlgorithm):
     :param planner_kwargs: Further planner settings: for CEM ``smoothing``, ``init_std``, ``min_std``,
         ``noise_beta``;
         for MPPI ``temperature``, ``noise_std``, ``smoothing``; for iCEM ``decay``, ``keep_elites``,
-        ``noise_beta``, ``smoothing``, ``init_std``, ``min_std``.
+        ``noise_beta``, ``smoothing``, ``init_std``, ``min_std``; for every planner ``replan_interval``
+        k, between 1 and ``horizon`` (default 1): plan every k env steps and execute the plan's
+        actions open loop in between, k times less planning per step, in training and in
+        ``predict`` calls that pass their ``state`` back.
     :param model_train_freq: When to fit the predictive, reward and termination models: an int
         ``N`` (every N env steps) or ``"episode"`` (whenever an episode ended, as in the paper).
     :param model_gradient_steps: Adam steps per model fit.

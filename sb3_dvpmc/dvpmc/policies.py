@@ -393,7 +393,7 @@ class DVPMCPolicy(BasePolicy):
         rollout = self.make_rollout()
         rollout.generator = generator
         proposals = None
-        if bool(self.prior_fitted) and self.n_proposals > 0:
+        if bool(self.prior_fitted) and self.n_proposals > 0 and self.planner.replans(memory):
             if self.prior is not None:
                 proposals = self.prior.propose(obs, rollout, self.n_proposals, self.planner.horizon, generator)
             else:

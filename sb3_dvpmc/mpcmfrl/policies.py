@@ -104,11 +104,18 @@ class LookaheadSettings:
         own = {"horizon": self.horizon, "population_size": self.n_samples, "n_elites": self.n_elites}
         accepted = PLANNER_SETTINGS[self.sampler].keys()
         extra = dict(self.planner_kwargs or {})
-        unknown = sorted(set(extra) - (set(accepted) - set(own)))
+        if "replan_interval" in extra:
+            raise ValueError(
+                f"Invalid MPCMFRL parameter planner_kwargs={extra!r}: MPCMFRL plans at every env step and keeps no "
+                "plan between steps, so it has no replan_interval (DVPMC has)"
+            )
+        # Settings of the planner MPCMFRL sets itself, or that it has no use for.
+        free = set(accepted) - set(own) - {"replan_interval"}
+        unknown = sorted(set(extra) - free)
         if unknown:
             raise ValueError(
                 f"Invalid MPCMFRL parameter planner_kwargs={extra!r}: unknown keys {unknown}; "
-                f"sampler={self.sampler!r} accepts {sorted(set(accepted) - set(own))}"
+                f"sampler={self.sampler!r} accepts {sorted(free)}"
             )
         try:
             return planner_settings(self.sampler, **{k: v for k, v in own.items() if k in accepted}, **extra)
