@@ -109,7 +109,7 @@ class LookaheadSettings:
                 f"Invalid MPCMFRL parameter planner_kwargs={extra!r}: MPCMFRL plans at every env step and keeps no "
                 "plan between steps, so it has no replan_interval (DVPMC has)"
             )
-        # Settings of the planner MPCMFRL sets itself, or that it has no use for.
+        # What a user may set: neither what MPCMFRL sets itself nor the replanning interval.
         free = set(accepted) - set(own) - {"replan_interval"}
         unknown = sorted(set(extra) - free)
         if unknown:
