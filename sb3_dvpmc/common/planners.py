@@ -413,10 +413,6 @@ class BasePlanner(ABC):
             the memory for the next env step.
         """
         memory = self._checked_memory(memory, obs)
-        if proposals is not None:
-            proposals = self._check_proposals(proposals, obs)
-            if proposals.shape[1] == 0:
-                proposals = None
         interval = self.settings.replan_interval
         if interval > 1:
             reuse = memory["steps_left"] > 0
@@ -424,8 +420,12 @@ class BasePlanner(ABC):
             kept = {key: shift(value, self.sequence_dims[key]) if key in self.sequence_dims else value
                     for key, value in memory.items() if key in self._memory_keys}
             kept["steps_left"] = memory["steps_left"] - 1
-            if bool(reuse.all()):
+            if not self.replans(memory):
                 return memory["plan"][:, 0], kept
+        if proposals is not None:
+            proposals = self._check_proposals(proposals, obs)
+            if proposals.shape[1] == 0:
+                proposals = None
         mean, extra = self._optimize(obs, memory, score_fn, generator, proposals)
         mean = mean.clamp(-1.0, 1.0)
         # Shift by one step for the next call; the new last step starts at the centre of the bounds.
@@ -720,7 +720,7 @@ class ICEMPlanner(BasePlanner):
     sequence_dims: ClassVar[dict[str, int]] = {"plan": 1, "elites": 2}
 
     def initial_memory(self, n_envs: int, device: th.device | str = "cpu") -> PlannerMemory:
-        memory = super().initial_memory(n_envs, device)  # "plan", "action_std": the order of plan()'s memory
+        memory = super().initial_memory(n_envs, device)  # "plan", "action_std" (, "steps_left"): plan()'s order
         memory["elites"] = th.zeros(n_envs, self.settings.n_keep, self.horizon, self.action_dim, device=device)
         return memory
 
